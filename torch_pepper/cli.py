@@ -1,0 +1,93 @@
+"""``torch-pepper arm|nao|bukin [options]`` (also ``python -m torch_pepper``).
+
+The defaults reproduce the thesis's setups (DESIGN "Command line").
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import torch
+
+from .search import ALGORITHMS
+
+DEG2 = (math.pi / 180.0) ** 2
+
+#: per command: algos, trials, iterations, rollouts, elites, latent_dim, init_variance (rad^2)
+DEFAULTS = {
+    "arm": dict(algos=",".join(ALGORITHMS), trials=30, iterations=200, rollouts=50, elites=25,
+                latent_dim=11, init_variance=15 * DEG2, variance_floor=1e-6),
+    "bukin": dict(algos="pepper", trials=10, iterations=100, rollouts=20, elites=5, latent_dim=1,
+                  init_variance=1.0, variance_floor=1e-12),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="torch-pepper", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, d in DEFAULTS.items():
+        p = sub.add_parser(name, help=f"the thesis's {name} experiment",
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        p.add_argument("--algos", default=d["algos"], help=f"comma-separated, from {','.join(ALGORITHMS)}")
+        p.add_argument("--trials", type=int, default=d["trials"], help="independent trials, batched")
+        p.add_argument("--iterations", type=int, default=d["iterations"], help="updates per trial")
+        p.add_argument("--rollouts", type=int, default=d["rollouts"], help="H, rollouts per iteration")
+        p.add_argument("--elites", type=int, default=d["elites"], help="k, best rollouts used per update")
+        p.add_argument("--latent-dim", type=int, default=d["latent_dim"], help="n, PePPER's latent dims")
+        p.add_argument("--init-variance", type=float, default=d["init_variance"],
+                       help="s0, initial exploration variance per parameter (rad^2)")
+        p.add_argument("--variance-floor", type=float, default=d["variance_floor"],
+                       help="lower bound of every exploration variance after an update")
+        p.add_argument("--estep", choices=["new-mean", "old-mean"], default="new-mean",
+                       help="PePPER's E-step with the new mean (default) or the thesis's literal order")
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--device", default="cpu")
+        p.add_argument("--threads", type=int, default=1,
+                       help="torch.set_num_threads: 1 is fastest for these small batched ops on 2 cores")
+        p.add_argument("--out", type=Path, default=None, help=f"output folder (default runs/{name})")
+        p.add_argument("--resume", type=Path, default=None, help="continue the run in this folder")
+        p.add_argument("--no-progress", action="store_true", help="no progress bars")
+        if name == "bukin":
+            from .tasks.bukin import TEMPERATURE
+
+            p.add_argument("--temperature", type=float, default=TEMPERATURE,
+                           help="lambda of the reward exp(-lambda f)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    torch.set_num_threads(max(1, args.threads))
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    unknown = [a for a in algos if a not in ALGORITHMS]
+    if unknown:
+        print(f"torch-pepper: unknown algorithm(s) {unknown}; choose from {', '.join(ALGORITHMS)}", file=sys.stderr)
+        return 2
+    if not 1 <= args.elites <= args.rollouts:
+        print(f"torch-pepper: --elites {args.elites} must be between 1 and --rollouts {args.rollouts}", file=sys.stderr)
+        return 2
+    out = args.resume or args.out or Path("runs") / args.command
+    from .runner import RunConfig
+
+    cfg = RunConfig(
+        algos=algos, trials=args.trials, iterations=args.iterations, rollouts=args.rollouts,
+        elites=args.elites, latent_dim=args.latent_dim, init_variance=args.init_variance,
+        seed=args.seed, device=args.device, variance_floor=args.variance_floor, estep=args.estep,
+    )
+    if args.command == "bukin":
+        from .tasks.bukin import run
+
+        run(cfg, out, temperature=args.temperature, progress=not args.no_progress)
+    elif args.command == "arm":
+        from .tasks.arm import run
+
+        run(cfg, out, progress=not args.no_progress)
+    print(f"results in {out}/results.json")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""The thesis's experiments as runnable tasks (``torch-pepper arm|nao|bukin``)."""

@@ -1,0 +1,165 @@
+"""Sec. 4.3: PePPER on the sixth Bukin function, and the Fig. 4.10 picture.
+
+Setup (DESIGN): d = 2, p = 1, phi = 1, T = 1; 20 samples, 5 best, 100 iterations, n = 1,
+10 trials; each trial's initial mean uniform in x in [-15, -5], y in [-3, 3].
+
+Documented choices (measured over 10 trials, seed 0, see the CHANGELOG/README):
+- reward ``exp(-lambda f)`` with ``lambda = 0.01`` (:data:`TEMPERATURE`), through the
+  library's log-space transform: within the 5 elites the weights then still tell samples
+  apart on the ridge (f differences of ~1-100), without collapsing onto the single best one.
+- initial exploration ``s0 = 1`` per coordinate (:data:`INIT_VARIANCE`): the start is up to
+  ~3 away from the ridge, and a unit standard deviation reaches it in a few iterations.
+- variance floor ``1e-12`` (:data:`VARIANCE_FLOOR`): on the ridge ``f = 100 sqrt(|dy|)``, so
+  ``f(mean) < 0.5`` needs the exploration across the ridge to reach ``|dy| ~ 1e-5``; the
+  library's default floor 1e-6 (std 1e-3) would hold f near 3.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ..envs.bukin import BUKIN_OPTIMUM, BukinEnv, bukin6
+from ..runner import Task
+
+TEMPERATURE = 0.01
+INIT_VARIANCE = 1.0
+VARIANCE_FLOOR = 1e-12
+#: iterations shown in the Fig. 4.10 panels
+PANELS = (1, 2, 3, 5, 10, 25, 50, 100)
+
+
+def initial_means(trials: int, g: torch.Generator) -> Tensor:
+    """``(trials, 2, 1)``: x uniform in [-15, -5], y uniform in [-3, 3]."""
+    x = -15.0 + 10.0 * torch.rand(trials, generator=g)
+    y = -3.0 + 6.0 * torch.rand(trials, generator=g)
+    return torch.stack([x, y], -1).unsqueeze(-1)
+
+
+def ridge_angle_deg(xy: Tensor, direction: Tensor) -> Tensor:
+    """Angle (deg, 0..90) between ``direction`` ``(*S, 2)`` and the ridge ``y = 0.01 x^2``'s
+    tangent ``(1, 0.02 x)`` at ``xy`` ``(*S, 2)``.
+
+    >>> float(ridge_angle_deg(torch.tensor([-10.0, 1.0]), torch.tensor([1.0, -0.2])))
+    0.0
+    """
+    tangent = torch.stack([torch.ones_like(xy[..., 0]), 0.02 * xy[..., 0]], -1)
+    cos = (tangent * direction).sum(-1).abs() / (tangent.norm(dim=-1) * direction.norm(dim=-1))
+    return torch.rad2deg(torch.arccos(cos.clamp(max=1.0)))
+
+
+def principal_direction(search) -> Tensor | None:
+    """``(*B, 2)``: W's first column (PePPER), or the top eigenvector of CMA-ES's covariance."""
+    policy = getattr(search, "policy", None)
+    if policy is not None and hasattr(policy, "W"):
+        return policy.W.detach()[..., :, 0]
+    if hasattr(search, "es"):
+        vecs = []
+        for es in search.es:
+            C = torch.as_tensor(es.sm.covariance_matrix if hasattr(es.sm, "covariance_matrix") else es.C)
+            vecs.append(torch.linalg.eigh(C).eigenvectors[:, -1])
+        return torch.stack(vecs).to(search.mean.dtype)
+    return None
+
+
+def metrics(td, search) -> dict[str, Tensor]:
+    xy = td["action"][..., 0, 0, :]  # the mean: (*B, 2)
+    opt = torch.tensor(BUKIN_OPTIMUM, dtype=xy.dtype)
+    out = {"distance": (xy - opt).norm(dim=-1), "f": bukin6(xy), "x": xy[..., 0], "y": xy[..., 1]}
+    direction = principal_direction(search)
+    if direction is not None:
+        out["angle_deg"] = ridge_angle_deg(xy, direction)
+    return out
+
+
+class Fig410Recorder:
+    """Keeps what Fig. 4.10 shows for one trial: mean, principal direction, selected samples."""
+
+    def __init__(self, trial: int = 0, elites: int = 5) -> None:
+        self.trial, self.elites = trial, elites
+        self.frames: dict[str, dict[int, dict]] = {}
+
+    def __call__(self, algo: str, iteration: int, search, td) -> None:
+        if iteration not in PANELS:
+            return
+        r = td[("next", "reward")][self.trial, :, 0, 0]
+        samples = td["action"][self.trial, :, 0, :]
+        best = samples[r.topk(min(self.elites, r.numel())).indices]
+        direction = principal_direction(search)
+        self.frames.setdefault(algo, {})[iteration] = {
+            "mean": search.mean[self.trial, :, 0].tolist(),
+            "direction": None if direction is None else direction[self.trial].tolist(),
+            "samples": best.tolist(),
+        }
+
+
+def make_task(recorder: Fig410Recorder | None = None, device="cpu") -> Task:
+    return Task(
+        name="bukin",
+        env=BukinEnv(device=device),
+        action_dim=2,
+        feature_dim=1,
+        metrics=metrics,
+        mean0=initial_means,
+        temperature=TEMPERATURE,
+        on_iteration=recorder,
+    )
+
+
+def plot_fig410(frames: dict[int, dict], path, title: str = "PePPER on the sixth Bukin function") -> None:
+    """Fig. 4.10: per panel, f's contour, the mean (red star), W's column x10 (black line),
+    the selected samples (white crosses) and the optimum (red dot)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..runner import atomic_save
+
+    xs, ys = torch.linspace(-15, -5, 300), torch.linspace(-3, 3, 200)
+    X, Y = torch.meshgrid(xs, ys, indexing="xy")
+    Fv = bukin6(torch.stack([X, Y], -1))
+    its = sorted(frames)
+    cols = 4
+    rows = math.ceil(len(its) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.1 * rows), squeeze=False, sharex=True, sharey=True)
+    for ax in axes.flat:
+        ax.set_visible(False)
+    for ax, it in zip(axes.flat, its):
+        fr = frames[it]
+        ax.set_visible(True)
+        ax.contourf(X, Y, Fv, levels=30, cmap="viridis")
+        s = torch.tensor(fr["samples"])
+        ax.scatter(s[:, 0], s[:, 1], marker="x", c="white", s=30, linewidths=1.2, label="selected samples")
+        m = torch.tensor(fr["mean"])
+        if fr["direction"] is not None:
+            w = 10.0 * torch.tensor(fr["direction"])
+            ax.plot([m[0] - w[0], m[0] + w[0]], [m[1] - w[1], m[1] + w[1]], c="k", lw=2, label="principal component x10")
+        ax.scatter([m[0]], [m[1]], marker="*", c="red", s=160, edgecolors="k", zorder=5, label="mean")
+        ax.scatter([BUKIN_OPTIMUM[0]], [BUKIN_OPTIMUM[1]], c="red", s=40, zorder=5, label="optimum (-10, 1)")
+        ax.set_xlim(-15, -5)
+        ax.set_ylim(-3, 3)
+        ax.set_title(f"iteration {it}")
+    axes.flat[0].legend(loc="lower left", fontsize=7, framealpha=0.8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    atomic_save(lambda p: fig.savefig(p, dpi=110, format="png"), path)
+    plt.close(fig)
+
+
+def run(cfg, out, *, temperature: float = TEMPERATURE, progress: bool = True) -> dict:
+    """``torch-pepper bukin``: results.json and ``fig410_<algo>.png`` in ``out``."""
+    from pathlib import Path
+
+    from ..runner import run_task
+
+    recorder = Fig410Recorder(trial=0, elites=cfg.elites)
+    task = make_task(recorder, device=cfg.device)
+    task.temperature = temperature
+    cfg.extra["temperature"] = temperature
+    results = run_task(task, cfg, Path(out), progress=progress)
+    for algo, frames in recorder.frames.items():
+        plot_fig410(frames, Path(out) / f"fig410_{algo}.png", title=f"{algo} on the sixth Bukin function (trial 0)")
+    return results
