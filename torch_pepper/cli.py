@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 
 from .search import ALGORITHMS
+from .tasks import bukin as _bukin
 
 DEG2 = (math.pi / 180.0) ** 2
 
@@ -21,7 +22,7 @@ DEFAULTS = {
     "arm": dict(algos=",".join(ALGORITHMS), trials=30, iterations=200, rollouts=50, elites=25,
                 latent_dim=11, init_variance=15 * DEG2, variance_floor=1e-6),
     "bukin": dict(algos="pepper", trials=10, iterations=100, rollouts=20, elites=5, latent_dim=1,
-                  init_variance=1.0, variance_floor=1e-12),
+                  init_variance=_bukin.INIT_VARIANCE, variance_floor=_bukin.VARIANCE_FLOOR),
 }
 
 
@@ -50,10 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--out", type=Path, default=None, help=f"output folder (default runs/{name})")
         p.add_argument("--resume", type=Path, default=None, help="continue the run in this folder")
         p.add_argument("--no-progress", action="store_true", help="no progress bars")
+        if name == "arm":
+            p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"],
+                           help="torchrl logger for the per-iteration metrics (written under --out)")
         if name == "bukin":
-            from .tasks.bukin import TEMPERATURE
-
-            p.add_argument("--temperature", type=float, default=TEMPERATURE,
+            p.add_argument("--temperature", type=float, default=_bukin.TEMPERATURE,
                            help="lambda of the reward exp(-lambda f)")
     return parser
 
@@ -61,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(max(1, args.threads))
+    torch.set_flush_denormal(True)  # far-off Gaussian features are float32 denormals: 8x slower matmuls
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
     unknown = [a for a in algos if a not in ALGORITHMS]
     if unknown:
@@ -84,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "arm":
         from .tasks.arm import run
 
-        run(cfg, out, progress=not args.no_progress)
+        run(cfg, out, progress=not args.no_progress, logger=args.logger)
     print(f"results in {out}/results.json")
     return 0
 

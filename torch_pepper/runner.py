@@ -34,6 +34,7 @@ class Task:
         temperature: ``lambda`` of the exponential reward transform, None if the rewards
             are already >= 0.
         on_iteration: optional ``(algo, iteration, search, td) -> None`` hook (figures).
+        dtype: of the search's tensors.
     """
 
     name: str
@@ -44,6 +45,7 @@ class Task:
     mean0: Callable[[int, torch.Generator], Tensor] | None = None
     temperature: float | None = None
     on_iteration: Callable | None = None
+    dtype: torch.dtype = torch.float32
 
 
 @dataclass
@@ -122,7 +124,7 @@ def run_algorithm(
     from tqdm.auto import tqdm
 
     g = torch.Generator().manual_seed(cfg.seed)
-    mean0 = None if task.mean0 is None else task.mean0(cfg.trials, g).to(cfg.device)
+    mean0 = None if task.mean0 is None else task.mean0(cfg.trials, g).to(cfg.device, task.dtype)
     search = make_search(
         algo,
         action_dim=task.action_dim,
@@ -137,6 +139,7 @@ def run_algorithm(
         estep=cfg.estep,
         mean0=mean0,
         seed=cfg.seed,
+        dtype=task.dtype,
         device=cfg.device,
     )
     history: dict[str, list[float]] = {}

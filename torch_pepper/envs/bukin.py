@@ -19,7 +19,7 @@ BUKIN_OPTIMUM = (-10.0, 1.0)
 def bukin6(xy: Tensor) -> Tensor:
     """``f(x, y) = 100 sqrt(|y - 0.01 x^2|) + 0.01 |x + 10|`` (4.3) for ``xy: (*S, 2)`` -> ``(*S,)``.
 
-    >>> float(bukin6(torch.tensor([-10.0, 1.0])))
+    >>> float(bukin6(torch.tensor([-10.0, 1.0], dtype=torch.float64)))
     0.0
     """
     x, y = xy[..., 0], xy[..., 1]

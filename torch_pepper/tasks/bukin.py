@@ -7,8 +7,11 @@ Documented choices (measured over 10 trials, seed 0, see the CHANGELOG/README):
 - reward ``exp(-lambda f)`` with ``lambda = 0.01`` (:data:`TEMPERATURE`), through the
   library's log-space transform: within the 5 elites the weights then still tell samples
   apart on the ridge (f differences of ~1-100), without collapsing onto the single best one.
-- initial exploration ``s0 = 1`` per coordinate (:data:`INIT_VARIANCE`): the start is up to
-  ~3 away from the ridge, and a unit standard deviation reaches it in a few iterations.
+- initial exploration ``s0 = 4`` per coordinate (:data:`INIT_VARIANCE`, std 2): the start is
+  up to ~5 away from the ridge, and top-k EM shrinks the exploration geometrically, so a
+  smaller start (s0 = 1) leaves 1-3 of 10 trials stuck off the ridge (f ~ 50-150) in float64
+  runs of seeds 0-2, while s0 = 4 puts the mean on the ridge in all of them (median f 0.10,
+  0.18, 0.42; W aligned within 10 deg in 10/10 trials each).
 - variance floor ``1e-12`` (:data:`VARIANCE_FLOOR`): on the ridge ``f = 100 sqrt(|dy|)``, so
   ``f(mean) < 0.5`` needs the exploration across the ridge to reach ``|dy| ~ 1e-5``; the
   library's default floor 1e-6 (std 1e-3) would hold f near 3.
@@ -25,7 +28,7 @@ from ..envs.bukin import BUKIN_OPTIMUM, BukinEnv, bukin6
 from ..runner import Task
 
 TEMPERATURE = 0.01
-INIT_VARIANCE = 1.0
+INIT_VARIANCE = 4.0
 VARIANCE_FLOOR = 1e-12
 #: iterations shown in the Fig. 4.10 panels
 PANELS = (1, 2, 3, 5, 10, 25, 50, 100)
@@ -66,7 +69,7 @@ def principal_direction(search) -> Tensor | None:
 
 def metrics(td, search) -> dict[str, Tensor]:
     xy = td["action"][..., 0, 0, :]  # the mean: (*B, 2)
-    opt = torch.tensor(BUKIN_OPTIMUM, dtype=xy.dtype)
+    opt = torch.tensor(BUKIN_OPTIMUM, dtype=xy.dtype, device=xy.device)
     out = {"distance": (xy - opt).norm(dim=-1), "f": bukin6(xy), "x": xy[..., 0], "y": xy[..., 1]}
     direction = principal_direction(search)
     if direction is not None:
@@ -98,13 +101,15 @@ class Fig410Recorder:
 def make_task(recorder: Fig410Recorder | None = None, device="cpu") -> Task:
     return Task(
         name="bukin",
-        env=BukinEnv(device=device),
+        env=BukinEnv(device=device, dtype=torch.float64),
         action_dim=2,
         feature_dim=1,
         metrics=metrics,
         mean0=initial_means,
         temperature=TEMPERATURE,
         on_iteration=recorder,
+        # float64: on the ridge, float32 rounding of y - 0.01 x^2 alone gives f ~ 0.03
+        dtype=torch.float64,
     )
 
 

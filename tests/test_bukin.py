@@ -1,0 +1,42 @@
+"""Sec. 4.3 end to end: the Bukin command, its files, and the thesis's qualitative result."""
+
+import json
+import statistics
+
+import torch
+
+from torch_pepper.cli import main
+from torch_pepper.envs.bukin import BukinEnv, bukin6
+from torch_pepper.tasks.bukin import ridge_angle_deg
+
+torch.set_num_threads(1)
+
+
+def test_bukin_function_and_env():
+    assert bukin6(torch.tensor([-10.0, 1.0], dtype=torch.float64)).item() < 1e-6
+    # on the ridge y = 0.01 x^2 only the |x + 10| term is left
+    assert abs(bukin6(torch.tensor([-12.0, 1.44], dtype=torch.float64)).item() - 0.02) < 1e-6
+    assert abs(bukin6(torch.tensor([-10.0, 1.04])).item() - 20.0) < 1e-3
+    td = BukinEnv().episode(torch.tensor([[[-10.0], [1.04]], [[-12.0], [1.44]]], dtype=torch.float64))
+    assert torch.allclose(td["next", "reward"].flatten(), -torch.tensor([20.0, 0.02], dtype=torch.float64), atol=1e-6)
+    assert ridge_angle_deg(torch.tensor([0.0, 0.0]), torch.tensor([0.0, 1.0])).item() == 90.0
+
+
+def test_bukin_command_writes_results_and_figure(tmp_path):
+    assert main(["bukin", "--iterations", "5", "--out", str(tmp_path), "--no-progress"]) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["task"] == "bukin" and res["config"]["iterations"] == 5
+    e = res["algorithms"]["pepper"]
+    assert len(e["return_mean"]) == 6 and len(e["distance_mean"]) == 6 and len(e["latent_dim"]) == 6
+    assert set(e["final"]) >= {"return", "distance", "f", "angle_deg", "x", "y"}
+    assert len(e["final"]["f"]) == 10
+    assert (tmp_path / "fig410_pepper.png").stat().st_size > 10_000
+
+
+def test_bukin_default_run_reaches_the_ridge_aligned(tmp_path):
+    """The thesis's picture: the mean on the ridge, W's column along it (10 trials, seed 0)."""
+    assert main(["bukin", "--out", str(tmp_path), "--no-progress"]) == 0
+    final = json.loads((tmp_path / "results.json").read_text())["algorithms"]["pepper"]["final"]
+    assert all(map(lambda v: v == v, final["f"]))  # no NaN
+    assert statistics.median(final["f"]) <= 0.5
+    assert sum(a <= 10.0 for a in final["angle_deg"]) >= 8

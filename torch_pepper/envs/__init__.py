@@ -1,0 +1,31 @@
+"""TorchRL environments of the thesis's experiments, and the transforms the actor needs."""
+
+from __future__ import annotations
+
+from torchrl.data import Unbounded
+from torchrl.envs import Compose, EnvBase, InitTracker, TensorDictPrimer, TransformedEnv
+
+from ..policies import THETA_KEY
+from .arm import ArmTrackingEnv
+from .bukin import BukinEnv, bukin6
+
+__all__ = ["ArmTrackingEnv", "BukinEnv", "NaoOneLegEnv", "bukin6", "episodic_exploration"]
+
+
+def episodic_exploration(env: EnvBase, policy) -> TransformedEnv:
+    """Wrap ``env`` so that :class:`~torch_pepper.EpisodicActor` can hold its exploration.
+
+    Adds torchrl's ``InitTracker`` (``"is_init"``: True on the first step of an episode) and a
+    ``TensorDictPrimer`` for ``("exploration", "theta")`` (``(d, p)`` per env batch element),
+    which carries the episode's ``Theta`` from step to step and into the collected data.
+    """
+    spec = Unbounded(shape=(policy.action_dim, policy.feature_dim), dtype=policy.M.dtype, device=env.device)
+    return TransformedEnv(env, Compose(InitTracker(), TensorDictPrimer({THETA_KEY: spec}, expand_specs=True)))
+
+
+def __getattr__(name: str):
+    if name == "NaoOneLegEnv":  # pybullet is imported only when the NAO env is asked for
+        from .nao import NaoOneLegEnv
+
+        return NaoOneLegEnv
+    raise AttributeError(name)

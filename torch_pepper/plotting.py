@@ -1,0 +1,79 @@
+"""Figures from ``results.json`` entries: learning curves with their spread (Fig. 4.3/4.4)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .runner import atomic_save
+
+#: one colour per algorithm, the same in every figure
+COLORS = {
+    "pepper": "#d62728",
+    "pepper-isotropic": "#ff9896",
+    "power-static": "#7f7f7f",
+    "power-diagonal": "#1f77b4",
+    "power-full": "#2ca02c",
+    "power-joint": "#9467bd",
+    "cmaes": "#ff7f0e",
+}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _band(ax, entry: dict, name: str, metric: str = "return") -> None:
+    import numpy as np
+
+    mean, std = np.asarray(entry[f"{metric}_mean"]), np.asarray(entry[f"{metric}_std"])
+    it = np.arange(len(mean))
+    c = COLORS.get(name)
+    ax.plot(it, mean, color=c, lw=1.8, label=name)
+    ax.fill_between(it, mean - std, mean + std, color=c, alpha=0.18, lw=0)
+
+
+def plot_curves(results: dict, path: Path, *, metric: str = "return", ylabel: str | None = None) -> None:
+    """Fig. 4.3: every algorithm's mean (line) +- std over trials (band), per iteration."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7.5, 4.6))
+    for name, entry in results["algorithms"].items():
+        _band(ax, entry, name, metric)
+    cfg = results["config"]
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(ylabel or f"{metric} of the mean policy")
+    ax.set_title(f"{results['task']}: {cfg['trials']} trials, {cfg['rollouts']} rollouts, {cfg['elites']} best")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    atomic_save(lambda p: fig.savefig(p, dpi=120, format="png"), path)
+    plt.close(fig)
+
+
+def plot_pairs(results: dict, path: Path, *, lead: str = "pepper", metric: str = "return") -> None:
+    """Fig. 4.4: ``lead`` against each other algorithm, one panel each."""
+    plt = _plt()
+    algos = results["algorithms"]
+    others = [a for a in algos if a != lead]
+    if lead not in algos or not others:
+        return
+    cols = min(3, len(others))
+    rows = -(-len(others) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False, sharey=True)
+    for ax in axes.flat:
+        ax.set_visible(False)
+    for ax, other in zip(axes.flat, others):
+        ax.set_visible(True)
+        _band(ax, algos[lead], lead, metric)
+        _band(ax, algos[other], other, metric)
+        ax.set_title(f"{lead} vs {other}", fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=7)
+        ax.set_xlabel("iteration")
+    fig.tight_layout()
+    atomic_save(lambda p: fig.savefig(p, dpi=110, format="png"), path)
+    plt.close(fig)

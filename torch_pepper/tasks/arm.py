@@ -1,0 +1,88 @@
+"""Sec. 4.1: the 26-joint planar arm tracking an ellipse; Fig. 4.1, 4.3 and 4.4.
+
+Protocol (DESIGN, the thesis): 26 joints, 50 steps, 19 Gaussian features (variance 3,
+spacing 3), 50 rollouts, the 25 best, 200 iterations, n = 11, 30 trials, every algorithm
+starting from M = 0 (all joints at zero) with the same initial exploration, 15 deg^2 per
+parameter. The reward is ``exp(-distance)`` per step (Eq. 4.2), so a return is at most 50.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from ..envs.arm import ArmTrackingEnv, draw_arm, ellipse_target
+from ..plotting import plot_curves, plot_pairs
+from ..runner import Task, atomic_save, run_task
+
+__all__ = ["make_task", "run", "plot_arm"]
+
+
+def metrics(td, search) -> dict[str, torch.Tensor]:
+    """``error``: the mean end-effector distance to the target over the episode."""
+    return {"error": td["next", "distance"][..., 0, :, 0].mean(-1)}
+
+
+class FinalMeans:
+    """Keeps each algorithm's final means ``(*B, d, p)`` (for the Fig. 4.1 drawing)."""
+
+    def __init__(self, iterations: int) -> None:
+        self.iterations, self.means = iterations, {}
+
+    def __call__(self, algo, iteration, search, td) -> None:
+        if iteration == self.iterations:
+            self.means[algo] = search.mean.detach().clone()
+
+
+def make_task(*, device="cpu", num_joints: int = 26, on_iteration=None) -> Task:
+    env = ArmTrackingEnv(num_joints=num_joints, horizon=50, num_features=19, device=device)
+    return Task(name="arm", env=env, action_dim=num_joints, feature_dim=19, metrics=metrics,
+                on_iteration=on_iteration)
+
+
+def plot_arm(env: ArmTrackingEnv, theta: torch.Tensor, path: Path, title: str) -> None:
+    """Fig. 4.1: the arm's configurations over the movement and the target ellipse."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    td = env.episode(theta.unsqueeze(0))[0]  # [T]
+    q = td["action"]  # (T, N)
+    fig, ax = plt.subplots(figsize=(7, 6))
+    draw_arm(ax, q.cpu(), ellipse_target(env.num_joints, env.horizon).cpu(), every=5)
+    err = td["next", "distance"].mean().item()
+    ax.set_title(f"{title}\nmean end-effector error {err:.3f}")
+    fig.tight_layout()
+    atomic_save(lambda p: fig.savefig(p, dpi=120, format="png"), path)
+    plt.close(fig)
+
+
+def make_logger(kind: str, out: Path):
+    """A torchrl logger (``csv``, ``tensorboard``, ``wandb``) writing under ``out``, or None."""
+    if kind in ("", "none"):
+        return None
+    from torchrl.record.loggers import get_logger
+
+    return get_logger(kind, logger_name=str(out), experiment_name="arm")
+
+
+def run(cfg, out, *, progress: bool = True, logger: str = "csv") -> dict:
+    """``torch-pepper arm``: results.json, curves.png, pairs.png, arm.png in ``out``."""
+    out = Path(out)
+    finals = FinalMeans(cfg.iterations)
+    task = make_task(device=cfg.device, on_iteration=finals)
+
+    def figures(results: dict) -> None:
+        plot_curves(results, out / "curves.png", ylabel="return of the mean policy (max 50)")
+        plot_pairs(results, out / "pairs.png")
+
+    results = run_task(task, cfg, out, progress=progress, logger=make_logger(logger, out), after_each=figures)
+    lead = "pepper" if "pepper" in finals.means else next(iter(finals.means), None)
+    if lead is not None:
+        ret = torch.tensor(results["algorithms"][lead]["final"]["return"])
+        best = int(ret.argmax())
+        plot_arm(task.env, finals.means[lead][best], out / "arm.png",
+                 title=f"{lead}, best of {cfg.trials} trials after {cfg.iterations} iterations")
+    return results
