@@ -104,8 +104,9 @@ def test_w_and_noise_updates_are_stationary_points_of_the_bound(isotropic):
     D0 = torch.rand(1 if isotropic else d, generator=g, dtype=DT) + 0.2
     Ez, C = F.pepper_e_step(r, W0, D0)
     w, phi_sq = F.feature_weights(Q, phi)
-    W = F.pepper_w_update(r, Ez, C, w, phi_sq).requires_grad_()
-    D = F.pepper_noise_update(r, Ez, C, w, phi_sq, Q, W.detach(), isotropic=isotropic, floor=0.0)
+    S_rr, S_rz, S_zz = F.latent_moments(r, Ez, C, w, phi_sq)
+    W = F.pepper_w_update(S_rz, S_zz).requires_grad_()
+    D = F.pepper_noise_update(S_rr, S_rz, S_zz, Q, W.detach(), isotropic=isotropic, floor=0.0)
     D = D.requires_grad_()
     assert D.shape == D0.shape
     F.pepper_expected_log_likelihood(r, phi, Q, Ez, C, W, D).backward()

@@ -31,6 +31,7 @@ __all__ = [
     "feature_weights",
     "mean_update",
     "pepper_e_step",
+    "latent_moments",
     "pepper_w_update",
     "pepper_noise_update",
     "pepper_marginal_log_likelihood",
@@ -144,10 +145,18 @@ def select_elites(returns: Tensor, k: int) -> Tensor:
 
 
 def gather_rollouts(x: Tensor, idx: Tensor, batch_dims: int) -> Tensor:
-    """Pick rollouts ``idx`` (``(*B, k)``) from ``x`` of shape ``(*B, H, ...)``."""
-    extra = x.shape[batch_dims + 1 :]
-    index = idx.reshape(idx.shape + (1,) * len(extra)).expand(idx.shape + extra)
-    return x.gather(batch_dims, index)
+    """Pick rollouts ``idx`` (``(*B, k)``) from ``x`` of shape ``(*B, H, ...)`` -> ``(*B, k, ...)``.
+
+    Whole rows are copied through one flat index (much faster than an elementwise
+    ``gather`` with a broadcast index, and it works on expanded views).
+    """
+    B = x.shape[:batch_dims]
+    H = x.shape[batch_dims]
+    nb = int(torch.Size(B).numel())
+    offsets = torch.arange(nb, device=idx.device).reshape(*B, 1) * H if batch_dims else 0
+    flat = (idx + offsets).reshape(-1)
+    rows = x.reshape(nb * H, *x.shape[batch_dims + 1 :]).index_select(0, flat)
+    return rows.reshape(*idx.shape, *x.shape[batch_dims + 1 :])
 
 
 def effective_sample_size(weights: Tensor) -> Tensor:
@@ -200,8 +209,9 @@ def mean_update(a: Tensor, phi: Tensor, Q: Tensor) -> Tensor:
     """
     _total_weight(Q)
     w, _ = feature_weights(Q, phi)
-    A = torch.einsum("...n,...ni,...nj->...ij", w, a, phi)  # (*B, d, p)
-    B = torch.einsum("...n,...ni,...nj->...ij", w, phi, phi)  # (*B, p, p), symmetric PSD
+    wphi = w.unsqueeze(-1) * phi  # (*B, N, p)
+    A = a.transpose(-1, -2) @ wphi  # sum w a phi^T: (*B, d, p)
+    B = phi.transpose(-1, -2) @ wphi  # sum w phi phi^T: (*B, p, p), symmetric PSD
     # M B = A  <=>  B M^T = A^T (B symmetric); a solve, never an inverse
     return torch.linalg.solve(B, A.transpose(-1, -2)).transpose(-1, -2)
 
@@ -239,41 +249,39 @@ def pepper_e_step(r: Tensor, W: Tensor, D: Tensor) -> tuple[Tensor, Tensor]:
 # ----------------------------------------------------------------------------- M-step, W and D
 
 
-def _latent_moments(r: Tensor, Ez: Tensor, C: Tensor, w: Tensor, phi_sq: Tensor):
-    """``sum w r Ez^T`` (*B, d, n) and ``sum w Ezz`` (*B, n, n)."""
-    S_rz = torch.einsum("...n,...ni,...nj->...ij", w, r, Ez)
-    S_zz = (w * phi_sq).sum(-1)[..., None, None] * C + torch.einsum(
-        "...n,...ni,...nj->...ij", w, Ez, Ez
-    )
-    return S_rz, S_zz
-
-
-def pepper_w_update(r: Tensor, Ez: Tensor, C: Tensor, w: Tensor, phi_sq: Tensor) -> Tensor:
-    """``W' = [sum w r E[z]^T] [sum w E[z z^T]]^-1``, Eq. (3.20).
+def latent_moments(r: Tensor, Ez: Tensor, C: Tensor, w: Tensor, phi_sq: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The weighted sufficient statistics the W and D updates share (3.20, 3.31).
 
     Args:
         r: ``(*B, N, d)`` residuals from the new mean; Ez: ``(*B, N, n)``; C: ``(*B, n, n)``;
         w: ``(*B, N)`` = ``Q / |phi|^2``; phi_sq: ``(*B, N)``.
 
     Returns:
+        ``S_rr = diag(sum w r r^T)`` ``(*B, d)``, ``S_rz = sum w r E[z]^T`` ``(*B, d, n)`` and
+        ``S_zz = sum w E[z z^T] = (sum w |phi|^2) C + sum w E[z] E[z]^T`` ``(*B, n, n)``.
+    """
+    wr = w.unsqueeze(-1) * r  # (*B, N, d)
+    S_rr = (wr * r).sum(-2)
+    S_rz = wr.transpose(-1, -2) @ Ez
+    S_zz = (w * phi_sq).sum(-1)[..., None, None] * C + (w.unsqueeze(-1) * Ez).transpose(-1, -2) @ Ez
+    return S_rr, S_rz, S_zz
+
+
+def pepper_w_update(S_rz: Tensor, S_zz: Tensor) -> Tensor:
+    """``W' = [sum w r E[z]^T] [sum w E[z z^T]]^-1``, Eq. (3.20), from :func:`latent_moments`.
+
+    Args:
+        S_rz: ``(*B, d, n)``; S_zz: ``(*B, n, n)`` (symmetric positive definite).
+
+    Returns:
         ``W'``: ``(*B, d, n)``.
     """
-    S_rz, S_zz = _latent_moments(r, Ez, C, w, phi_sq)
     L = torch.linalg.cholesky(S_zz)
     return torch.cholesky_solve(S_rz.transpose(-1, -2), L).transpose(-1, -2)
 
 
 def pepper_noise_update(
-    r: Tensor,
-    Ez: Tensor,
-    C: Tensor,
-    w: Tensor,
-    phi_sq: Tensor,
-    Q: Tensor,
-    W_new: Tensor,
-    *,
-    isotropic: bool,
-    floor: float,
+    S_rr: Tensor, S_rz: Tensor, S_zz: Tensor, Q: Tensor, W_new: Tensor, *, isotropic: bool, floor: float
 ) -> Tensor:
     """Diagonal ``D'`` (3.31, Alg. 2) or isotropic ``sigma^2'`` (3.23, Alg. 1).
 
@@ -281,14 +289,15 @@ def pepper_noise_update(
     ``sigma^2' = trace[same sum] / (d sum Q)``. The denominator is the plain sum of ``Q`` over
     the selected, unmasked samples. The result is floored at ``floor``.
 
+    Args:
+        S_rr, S_rz, S_zz: from :func:`latent_moments`; Q: ``(*B, N)``; W_new: ``(*B, d, n)``.
+
     Returns:
         ``(*B, d)``, or ``(*B, 1)`` when ``isotropic``.
     """
-    S_rz, S_zz = _latent_moments(r, Ez, C, w, phi_sq)
-    rr = torch.einsum("...n,...ni->...i", w, r * r)  # diag sum w r r^T: (*B, d)
     cross = (W_new * S_rz).sum(-1)  # diag(W' sum w Ez r^T): (*B, d)
     quad = ((W_new @ S_zz) * W_new).sum(-1)  # diag(W' S_zz W'^T): (*B, d)
-    diag = (rr - 2.0 * cross + quad) / _total_weight(Q).unsqueeze(-1)
+    diag = (S_rr - 2.0 * cross + quad) / _total_weight(Q).unsqueeze(-1)
     if isotropic:
         diag = diag.mean(-1, keepdim=True)  # trace / d
     return diag.clamp_min(floor)
@@ -387,9 +396,9 @@ def pepper_expected_log_likelihood(
     phi_sq = (phi * phi).sum(-1)
     w, _ = feature_weights(Q, phi)
     Dfull = D.expand(W.shape[:-1])  # (*B, d)
-    S_rz, S_zz = _latent_moments(r, Ez, C, w, phi_sq)
+    S_rr, S_rz, S_zz = latent_moments(r, Ez, C, w, phi_sq)
     quad = (
-        (torch.einsum("...n,...ni->...i", w, r * r) / Dfull).sum(-1)  # sum w r^T D^-1 r
+        (S_rr / Dfull).sum(-1)  # sum w r^T D^-1 r
         - 2.0 * ((W * S_rz).sum(-1) / Dfull).sum(-1)  # sum w r^T D^-1 W Ez
         + ((W.transpose(-1, -2) @ (W / Dfull.unsqueeze(-1))) * S_zz).sum((-1, -2))  # tr(W^T D^-1 W S_zz)
     )

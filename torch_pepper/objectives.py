@@ -197,9 +197,10 @@ class PePPERLoss(_EMLoss):
         Ez, C = F.pepper_e_step(a - phi @ M_e.transpose(-1, -2), W_old, D_old)  # (3.12, 3.13)
         r = a - phi @ M.transpose(-1, -2)
         w, phi_sq = F.feature_weights(Q, phi)
-        W = F.pepper_w_update(r, Ez, C, w, phi_sq)  # (3.20)
+        S_rr, S_rz, S_zz = F.latent_moments(r, Ez, C, w, phi_sq)
+        W = F.pepper_w_update(S_rz, S_zz)  # (3.20)
         D = F.pepper_noise_update(
-            r, Ez, C, w, phi_sq, Q, W, isotropic=pol.noise == "isotropic", floor=self.variance_floor
+            S_rr, S_rz, S_zz, Q, W, isotropic=pol.noise == "isotropic", floor=self.variance_floor
         )  # (3.31) / (3.23)
         self._remember(td, (M_e, W_old, D_old))
         pol.M.copy_(M)

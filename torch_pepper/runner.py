@@ -7,7 +7,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +17,7 @@ from torch import Tensor
 
 from .search import episode_returns, make_search
 
-__all__ = ["Task", "RunConfig", "run_algorithm", "run_task", "atomic_write_json", "atomic_save"]
+__all__ = ["Task", "RunConfig", "run_algorithm", "run_task", "load_checkpoint", "atomic_write_json", "atomic_save"]
 
 
 @dataclass
@@ -63,6 +63,7 @@ class RunConfig:
     device: str = "cpu"
     variance_floor: float = 1e-6
     estep: str = "new-mean"
+    checkpoint_every: float = 2.0  # seconds between checkpoints; 0 = after every iteration
     extra: dict = field(default_factory=dict)
 
 
@@ -112,6 +113,19 @@ def evaluate_mean(task: Task, search) -> dict[str, Tensor]:
     return out
 
 
+def _rng_state() -> dict:
+    import numpy as np
+
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}
+
+
+def _set_rng_state(state: dict) -> None:
+    import numpy as np
+
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])  # pycma samples from numpy's global generator
+
+
 def run_algorithm(
     task: Task,
     algo: str,
@@ -119,8 +133,14 @@ def run_algorithm(
     *,
     progress: bool = True,
     logger=None,
+    resume: dict | None = None,
+    checkpoint: Callable[[dict], None] | None = None,
 ) -> dict[str, Any]:
-    """All trials of one algorithm as one batched program; returns its results entry."""
+    """All trials of one algorithm as one batched program; returns its results entry.
+
+    ``checkpoint(state)`` is called after every iteration with everything needed to go on
+    (search state, RNG states, history); ``resume`` is such a state to continue from.
+    """
     from tqdm.auto import tqdm
 
     g = torch.Generator().manual_seed(cfg.seed)
@@ -142,9 +162,18 @@ def run_algorithm(
         dtype=task.dtype,
         device=cfg.device,
     )
+    hook = task.on_iteration
     history: dict[str, list[float]] = {}
     latent: list[int] = []
-    start = time.perf_counter()
+    done, spent = 0, 0.0
+    if resume is not None:
+        search.load_state_dict(resume["search"])
+        _set_rng_state(resume["rng"])
+        history, latent = resume["history"], resume["latent"]
+        done, spent = resume["iteration"], resume["seconds"]
+        if hook is not None and hasattr(hook, "load_state_dict"):
+            hook.load_state_dict(resume["hook"])
+    start = time.perf_counter() - spent
 
     def record(it: int) -> dict[str, Tensor]:
         m = evaluate_mean(task, search)
@@ -156,25 +185,50 @@ def run_algorithm(
                 logger.log_scalar(f"{algo}/{k}_mean", mu, step=it)
         if hasattr(search, "policy") and hasattr(search.policy, "latent_dim"):
             latent.append(int(search.policy.W.shape[-1]))
-        return m
+        return {k: v.double().cpu().tolist() for k, v in m.items()}
 
-    bar = tqdm(range(cfg.iterations), desc=f"{task.name}:{algo}", disable=not progress, leave=False)
-    metrics = record(0)
+    def save(it: int, final: dict) -> None:
+        if checkpoint is not None:
+            checkpoint({
+                "algo": algo, "iteration": it, "search": search.state_dict(), "rng": _rng_state(),
+                "history": history, "latent": latent, "final": final,
+                "seconds": time.perf_counter() - start,
+                "hook": hook.state_dict() if hook is not None and hasattr(hook, "state_dict") else None,
+            })
+
+    final = resume["final"] if resume is not None else record(0)
+    bar = tqdm(range(done, cfg.iterations), desc=f"{task.name}:{algo}", disable=not progress,
+               leave=False, initial=done, total=cfg.iterations)
     for it in bar:
         theta = search.ask()
         td = task.env.episode(theta)
         search.tell(td)
-        if task.on_iteration is not None:
-            task.on_iteration(algo, it + 1, search, td)
-        metrics = record(it + 1)
+        if hook is not None:
+            hook(algo, it + 1, search, td)
+        final = record(it + 1)
+        save(it + 1, final)
         bar.set_postfix(ret=f"{history['return_mean'][-1]:.3g}")
     bar.close()
     entry: dict[str, Any] = dict(history)
-    entry["final"] = {k: v.double().cpu().tolist() for k, v in metrics.items()}
+    entry["final"] = final
     entry["seconds"] = time.perf_counter() - start
     if latent:
         entry["latent_dim"] = latent
     return entry
+
+
+def _config_dict(cfg: RunConfig) -> dict:
+    d = asdict(cfg)
+    d["algos"] = list(d["algos"])
+    return d
+
+
+def load_checkpoint(out: Path) -> dict:
+    """The checkpoint of the run in ``out`` (``checkpoint.pt``), for ``--resume``."""
+    path = Path(out) / "checkpoint.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint to resume in {out} (expected {path})")
+    return torch.load(path, weights_only=False)
 
 
 def run_task(
@@ -185,9 +239,24 @@ def run_task(
     progress: bool = True,
     logger=None,
     after_each: Callable[[dict], None] | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
-    """Run every algorithm of ``cfg`` and write ``out/results.json`` after each one."""
-    results: dict[str, Any] = {
+    """Run every algorithm of ``cfg``; write ``out/results.json`` after each one.
+
+    A checkpoint (``out/checkpoint.pt``: results so far, the running algorithm's search and
+    RNG states) is written atomically after an iteration once ``checkpoint_every`` seconds
+    have passed since the last one (``cfg.checkpoint_every``; 0: after every iteration), and at the end of every
+    algorithm. ``resume=True`` continues from it; the run then ends with the results of an
+    uninterrupted run with the same seed (``seconds`` aside).
+    """
+    out = Path(out)
+    state = load_checkpoint(out) if resume else None
+    if state is not None and state["config"] != _config_dict(cfg):
+        raise ValueError(
+            f"the checkpoint in {out} was made with another configuration:\n{state['config']}\n"
+            f"vs now\n{_config_dict(cfg)}\nresume with the same options (or a new --out)"
+        )
+    results: dict[str, Any] = state["results"] if state is not None else {
         "task": task.name,
         "config": {
             "algos": list(cfg.algos), "trials": cfg.trials, "iterations": cfg.iterations,
@@ -197,9 +266,24 @@ def run_task(
         },
         "algorithms": {},
     }
+    last = [time.monotonic()]
+
+    def save(current: dict | None, force: bool = False) -> None:
+        if not force and time.monotonic() - last[0] < cfg.checkpoint_every:
+            return
+        payload = {"config": _config_dict(cfg), "results": results, "current": current}
+        atomic_save(lambda p: torch.save(payload, p), out / "checkpoint.pt")
+        last[0] = time.monotonic()
+
     for algo in cfg.algos:
-        results["algorithms"][algo] = run_algorithm(task, algo, cfg, progress=progress, logger=logger)
-        atomic_write_json(Path(out) / "results.json", results)
+        if algo in results["algorithms"]:
+            continue  # finished before the interruption
+        partial = state["current"] if state is not None and state["current"] and state["current"]["algo"] == algo else None
+        results["algorithms"][algo] = run_algorithm(
+            task, algo, cfg, progress=progress, logger=logger, resume=partial, checkpoint=save
+        )
+        atomic_write_json(out / "results.json", results)
+        save(None, force=True)
         if after_each is not None:
             after_each(results)
     return results

@@ -30,6 +30,12 @@ class FinalMeans:
     def __init__(self, iterations: int) -> None:
         self.iterations, self.means = iterations, {}
 
+    def state_dict(self) -> dict:
+        return {"means": self.means}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.means = state["means"]
+
     def __call__(self, algo, iteration, search, td) -> None:
         if iteration == self.iterations:
             self.means[algo] = search.mean.detach().clone()
@@ -68,7 +74,7 @@ def make_logger(kind: str, out: Path):
     return get_logger(kind, logger_name=str(out), experiment_name="arm")
 
 
-def run(cfg, out, *, progress: bool = True, logger: str = "csv") -> dict:
+def run(cfg, out, *, progress: bool = True, logger: str = "csv", resume: bool = False) -> dict:
     """``torch-pepper arm``: results.json, curves.png, pairs.png, arm.png in ``out``."""
     out = Path(out)
     finals = FinalMeans(cfg.iterations)
@@ -78,7 +84,8 @@ def run(cfg, out, *, progress: bool = True, logger: str = "csv") -> dict:
         plot_curves(results, out / "curves.png", ylabel="return of the mean policy (max 50)")
         plot_pairs(results, out / "pairs.png")
 
-    results = run_task(task, cfg, out, progress=progress, logger=make_logger(logger, out), after_each=figures)
+    results = run_task(task, cfg, out, progress=progress, logger=make_logger(logger, out),
+                       after_each=figures, resume=resume)
     lead = "pepper" if "pepper" in finals.means else next(iter(finals.means), None)
     if lead is not None:
         ret = torch.tensor(results["algorithms"][lead]["final"]["return"])

@@ -84,6 +84,12 @@ class Fig410Recorder:
         self.trial, self.elites = trial, elites
         self.frames: dict[str, dict[int, dict]] = {}
 
+    def state_dict(self) -> dict:
+        return {"frames": self.frames}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.frames = state["frames"]
+
     def __call__(self, algo: str, iteration: int, search, td) -> None:
         if iteration not in PANELS:
             return
@@ -154,17 +160,19 @@ def plot_fig410(frames: dict[int, dict], path, title: str = "PePPER on the sixth
     plt.close(fig)
 
 
-def run(cfg, out, *, temperature: float = TEMPERATURE, progress: bool = True) -> dict:
-    """``torch-pepper bukin``: results.json and ``fig410_<algo>.png`` in ``out``."""
+def run(cfg, out, *, progress: bool = True, resume: bool = False) -> dict:
+    """``torch-pepper bukin``: results.json and ``fig410_<algo>.png`` in ``out``.
+
+    ``cfg.extra["temperature"]`` is lambda (default :data:`TEMPERATURE`).
+    """
     from pathlib import Path
 
     from ..runner import run_task
 
     recorder = Fig410Recorder(trial=0, elites=cfg.elites)
     task = make_task(recorder, device=cfg.device)
-    task.temperature = temperature
-    cfg.extra["temperature"] = temperature
-    results = run_task(task, cfg, Path(out), progress=progress)
+    task.temperature = cfg.extra.setdefault("temperature", TEMPERATURE)
+    results = run_task(task, cfg, Path(out), progress=progress, resume=resume)
     for algo, frames in recorder.frames.items():
         plot_fig410(frames, Path(out) / f"fig410_{algo}.png", title=f"{algo} on the sixth Bukin function (trial 0)")
     return results

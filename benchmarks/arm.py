@@ -1,0 +1,80 @@
+"""PePPER over the full arm protocol (30 trials x 200 iterations x 50 rollouts), batched.
+
+Reports, in one process (1 thread unless --threads):
+- the batched run's wall time and its split into sampling (ask), kinematics + reward
+  (env.episode of the rollouts and of the mean policy) and the EM update (tell);
+- the same trials run one at a time (a Python loop over trials, the plain baseline);
+- pycma's CMA-ES for the same number of rollout evaluations.
+The two baselines run a share of the protocol (--baseline-share) and are scaled up linearly
+(their cost per iteration is constant); --baseline-share 1 runs them in full.
+
+    python benchmarks/arm.py [--threads 1] [--baseline-share 0.1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections import defaultdict
+
+import torch
+
+from torch_pepper.search import make_search
+from torch_pepper.tasks.arm import make_task
+
+TRIALS, ITERATIONS, H, K, N = 30, 200, 50, 25, 11
+S0 = 15 * (torch.pi / 180) ** 2
+
+
+def run(algo: str, trials: int, iterations: int, env, seed: int = 0) -> dict[str, float]:
+    search = make_search(algo, action_dim=26, feature_dim=19, batch_shape=(trials,), rollouts=H,
+                         elites=K, init_variance=S0, latent_dim=N, seed=seed)
+    t = defaultdict(float)
+    for _ in range(iterations):
+        t0 = time.perf_counter()
+        theta = search.ask()
+        t1 = time.perf_counter()
+        td = env.episode(theta)
+        t2 = time.perf_counter()
+        search.tell(td)
+        t3 = time.perf_counter()
+        env.episode(search.mean.unsqueeze(-3))  # evaluate the mean policy, as the runner does
+        t4 = time.perf_counter()
+        t["sampling"] += t1 - t0
+        t["kinematics"] += (t2 - t1) + (t4 - t3)
+        t["update"] += t3 - t2
+    t["total"] = sum(t.values())
+    return t
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--baseline-share", type=float, default=0.1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
+    env = make_task().env
+    run("pepper", TRIALS, 3, env)  # warm-up
+
+    batched = run("pepper", TRIALS, ITERATIONS, env)
+    share = args.baseline_share
+    n_loop = max(1, round(TRIALS * share))
+    loop = sum(run("pepper", 1, ITERATIONS, env, seed=s)["total"] for s in range(n_loop)) * TRIALS / n_loop
+    its = max(1, round(ITERATIONS * share))
+    cma = run("cmaes", TRIALS, its, env)["total"] * ITERATIONS / its
+
+    total = batched["total"]
+    print(f"PePPER, {TRIALS} trials x {ITERATIONS} iterations x {H} rollouts (26 joints, 19 features, n = {N}), "
+          f"{args.threads} thread(s)")
+    print(f"  batched             {total:7.2f} s   (goal <= 10 s)")
+    for part in ("sampling", "kinematics", "update"):
+        print(f"    {part:17s} {batched[part]:7.2f} s   {100 * batched[part] / total:5.1f} %")
+    print(f"  one trial at a time {loop:7.2f} s   {loop / total:5.1f}x the batched time"
+          f"{'' if n_loop == TRIALS else f' (scaled from {n_loop} trials)'}")
+    print(f"  pycma CMA-ES        {cma:7.2f} s   {cma / total:5.1f}x the batched time, same evaluations"
+          f"{'' if its == ITERATIONS else f' (scaled from {its} iterations)'}")
+
+
+if __name__ == "__main__":
+    main()
