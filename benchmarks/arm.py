@@ -53,6 +53,9 @@ def main() -> None:
     ap.add_argument("--baseline-share", type=float, default=0.1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(args.threads)  # numpy's BLAS (pycma) as well
     torch.set_flush_denormal(True)
     env = make_task().env
     run("pepper", TRIALS, 3, env)  # warm-up

@@ -14,6 +14,7 @@ import torch
 
 from .search import ALGORITHMS
 from .tasks import bukin as _bukin
+from .tasks import nao as _nao
 
 DEG2 = (math.pi / 180.0) ** 2
 
@@ -21,6 +22,9 @@ DEG2 = (math.pi / 180.0) ** 2
 DEFAULTS = {
     "arm": dict(algos=",".join(ALGORITHMS), trials=30, iterations=200, rollouts=50, elites=25,
                 latent_dim=11, init_variance=15 * DEG2, variance_floor=1e-6),
+    "nao": dict(algos="pepper", trials=1, iterations=30, rollouts=20, elites=5,
+                latent_dim=_nao.LATENT_DIM, init_variance=_nao.INIT_VARIANCE,
+                variance_floor=_nao.VARIANCE_FLOOR),
     "bukin": dict(algos="pepper", trials=10, iterations=100, rollouts=20, elites=5, latent_dim=1,
                   init_variance=_bukin.INIT_VARIANCE, variance_floor=_bukin.VARIANCE_FLOOR),
 }
@@ -47,13 +51,17 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--device", default="cpu")
         p.add_argument("--threads", type=int, default=1,
-                       help="torch.set_num_threads: 1 is fastest for these small batched ops on 2 cores")
+                       help="torch and BLAS threads: 1 is fastest for these small batched ops on 2 cores")
         p.add_argument("--out", type=Path, default=None, help=f"output folder (default runs/{name})")
         p.add_argument("--resume", type=Path, default=None, help="continue the run in this folder")
         p.add_argument("--no-progress", action="store_true", help="no progress bars")
+        p.add_argument("--checkpoint-every", type=float, default=2.0,
+                       help="seconds between checkpoints (0: after every iteration)")
         if name == "arm":
             p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"],
                            help="torchrl logger for the per-iteration metrics (written under --out)")
+        if name == "nao":
+            p.add_argument("--workers", type=int, default=2, help="pybullet worker processes")
         if name == "bukin":
             p.add_argument("--temperature", type=float, default=_bukin.TEMPERATURE,
                            help="lambda of the reward exp(-lambda f)")
@@ -63,6 +71,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(max(1, args.threads))
+    # numpy's BLAS too (pycma's eigendecompositions): with 2 threads on a busy 2-core
+    # machine one 494 x 494 eigh took 1 s instead of 20 ms
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(max(1, args.threads))
     torch.set_flush_denormal(True)  # far-off Gaussian features are float32 denormals: 8x slower matmuls
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
     unknown = [a for a in algos if a not in ALGORITHMS]
@@ -72,22 +85,30 @@ def main(argv: list[str] | None = None) -> int:
     if not 1 <= args.elites <= args.rollouts:
         print(f"torch-pepper: --elites {args.elites} must be between 1 and --rollouts {args.rollouts}", file=sys.stderr)
         return 2
-    out = args.resume or args.out or Path("runs") / args.command
-    from .runner import RunConfig
+    from .runner import RunConfig, load_checkpoint
 
-    cfg = RunConfig(
-        algos=algos, trials=args.trials, iterations=args.iterations, rollouts=args.rollouts,
-        elites=args.elites, latent_dim=args.latent_dim, init_variance=args.init_variance,
-        seed=args.seed, device=args.device, variance_floor=args.variance_floor, estep=args.estep,
-    )
+    if args.resume is not None:  # the checkpoint's own configuration, so the run is the same
+        out = args.resume
+        cfg = RunConfig(**load_checkpoint(out)["config"])
+    else:
+        out = args.out or Path("runs") / args.command
+        cfg = RunConfig(
+            algos=algos, trials=args.trials, iterations=args.iterations, rollouts=args.rollouts,
+            elites=args.elites, latent_dim=args.latent_dim, init_variance=args.init_variance,
+            seed=args.seed, device=args.device, variance_floor=args.variance_floor, estep=args.estep,
+            checkpoint_every=args.checkpoint_every,
+        )
+        if args.command == "bukin":
+            cfg.extra["temperature"] = args.temperature
+    progress, resume = not args.no_progress, args.resume is not None
     if args.command == "bukin":
-        from .tasks.bukin import run
-
-        run(cfg, out, temperature=args.temperature, progress=not args.no_progress)
+        _bukin.run(cfg, out, progress=progress, resume=resume)
+    elif args.command == "nao":
+        _nao.run(cfg, out, progress=progress, workers=args.workers, resume=resume)
     elif args.command == "arm":
         from .tasks.arm import run
 
-        run(cfg, out, progress=not args.no_progress, logger=args.logger)
+        run(cfg, out, progress=progress, logger=args.logger, resume=resume)
     print(f"results in {out}/results.json")
     return 0
 

@@ -18,6 +18,8 @@ tensor([[6., 5., 3.]])
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -40,6 +42,9 @@ __all__ = [
     "power_joint_update",
     "gaussian_log_likelihood",
     "effective_sample_size",
+    "reps_kl",
+    "reps_temperature",
+    "reps_weights",
 ]
 
 
@@ -157,6 +162,47 @@ def gather_rollouts(x: Tensor, idx: Tensor, batch_dims: int) -> Tensor:
     flat = (idx + offsets).reshape(-1)
     rows = x.reshape(nb * H, *x.shape[batch_dims + 1 :]).index_select(0, flat)
     return rows.reshape(*idx.shape, *x.shape[batch_dims + 1 :])
+
+
+def reps_kl(R: Tensor, eta: Tensor) -> Tensor:
+    """``KL(p || uniform)`` of the REPS weights ``p_h ∝ exp(R_h / eta)`` over the last dim."""
+    logp = torch.log_softmax(R / eta.unsqueeze(-1), dim=-1)
+    return (logp.exp() * (logp + math.log(R.shape[-1]))).sum(-1)
+
+
+def reps_temperature(R: Tensor, epsilon: float, iterations: int = 80) -> Tensor:
+    """Episode-based REPS temperature ``eta`` for returns ``R`` (``(*B, H)``) -> ``(*B,)``.
+
+    The new sample distribution ``p_h ∝ exp(R_h / eta)`` with the largest expected return
+    whose KL divergence from the old one (uniform over the ``H`` samples) is ``epsilon``:
+    ``eta`` minimises the dual ``g(eta) = eta epsilon + eta log mean_h exp(R_h / eta)``, whose
+    stationarity condition is ``KL(p || uniform) = epsilon``. The KL falls monotonically from
+    ``log H`` (eta -> 0) to 0 (eta -> inf), so it is solved by bisection on ``log eta``
+    (batched; the dual is 1-d and convex, so a bracketing solve is exact and cheap). For
+    ``epsilon >= log H`` the greedy limit (the tiniest eta bracketed) is returned.
+
+    >>> R = torch.tensor([0.0, 1.0, 2.0, 3.0])
+    >>> eta = reps_temperature(R, 0.5)
+    >>> round(float(reps_kl(R, eta)), 4)
+    0.5
+    """
+    if not epsilon > 0:
+        raise ValueError(f"the REPS KL bound epsilon must be > 0, got {epsilon}")
+    if not torch.isfinite(R).all():
+        raise ValueError("returns contain NaN or infinite values: the rollout data is broken")
+    spread = (R.amax(-1) - R.amin(-1)).clamp_min(torch.finfo(R.dtype).eps)  # (*B,)
+    lo, hi = torch.log(spread * 1e-6), torch.log(spread * 1e6)
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        too_greedy = reps_kl(R, mid.exp()) > epsilon  # KL too large: eta must grow
+        lo, hi = torch.where(too_greedy, mid, lo), torch.where(too_greedy, hi, mid)
+    return torch.exp(0.5 * (lo + hi))
+
+
+def reps_weights(R: Tensor, epsilon: float) -> Tensor:
+    """REPS sample weights ``exp((R - max R) / eta)`` (``(*B, H)``, max 1), see :func:`reps_temperature`."""
+    eta = reps_temperature(R, epsilon)
+    return torch.exp((R - R.amax(-1, keepdim=True)) / eta.unsqueeze(-1))
 
 
 def effective_sample_size(weights: Tensor) -> Tensor:

@@ -77,3 +77,15 @@ def plot_pairs(results: dict, path: Path, *, lead: str = "pepper", metric: str =
     fig.tight_layout()
     atomic_save(lambda p: fig.savefig(p, dpi=110, format="png"), path)
     plt.close(fig)
+
+
+def results_table(results: dict, iterations=(1, 10, 19, 50, 100, 200), metric: str = "return") -> str:
+    """A markdown table of ``metric`` mean +- std over trials at the given iterations."""
+    algos = results["algorithms"]
+    its = [i for i in iterations if all(i < len(e[f"{metric}_mean"]) for e in algos.values())]
+    lines = ["| algorithm | " + " | ".join(f"it. {i}" for i in its) + " |",
+             "|---|" + "---|" * len(its)]
+    for name, e in algos.items():
+        cells = [f"{e[f'{metric}_mean'][i]:.2f} +- {e[f'{metric}_std'][i]:.2f}" for i in its]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

@@ -67,6 +67,14 @@ class RunConfig:
     extra: dict = field(default_factory=dict)
 
 
+def _publish(tmp: str, path: Path) -> None:
+    """Give the temp file the mode a plain ``open`` would (mkstemp makes it 0600), move it."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
+
+
 def atomic_write_json(path: Path, obj: Any) -> None:
     """Write JSON so that an interrupted run leaves the previous complete file."""
     path = Path(path)
@@ -77,7 +85,7 @@ def atomic_write_json(path: Path, obj: Any) -> None:
             json.dump(obj, f, indent=1)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        _publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -92,7 +100,7 @@ def atomic_save(fig_or_fn: Callable[[str], None], path: Path) -> None:
     os.close(fd)
     try:
         fig_or_fn(tmp)
-        os.replace(tmp, path)
+        _publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -90,6 +90,9 @@ class CMAESSearch:
         rollouts: ``H`` (popsize). elites: ``k`` (``CMA_mu``).
         seed: learner ``b`` uses seed ``seed + b`` (pycma seeds numpy's global generator
             when it samples, so runs are repeatable only for a fixed seed).
+
+    pycma's eigendecompositions run on numpy's BLAS: on a small, busy machine limit its
+    threads (``threadpoolctl.threadpool_limits(1)``, as the command line does).
     """
 
     def __init__(

@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 from ..envs.arm import ArmTrackingEnv, draw_arm, ellipse_target
-from ..plotting import plot_curves, plot_pairs
+from ..plotting import plot_curves, plot_pairs, results_table
 from ..runner import Task, atomic_save, run_task
 
 __all__ = ["make_task", "run", "plot_arm"]
@@ -56,7 +56,7 @@ def plot_arm(env: ArmTrackingEnv, theta: torch.Tensor, path: Path, title: str) -
 
     td = env.episode(theta.unsqueeze(0))[0]  # [T]
     q = td["action"]  # (T, N)
-    fig, ax = plt.subplots(figsize=(7, 6))
+    fig, ax = plt.subplots(figsize=(10, 4.4))
     draw_arm(ax, q.cpu(), ellipse_target(env.num_joints, env.horizon).cpu(), every=5)
     err = td["next", "distance"].mean().item()
     ax.set_title(f"{title}\nmean end-effector error {err:.3f}")
@@ -75,7 +75,7 @@ def make_logger(kind: str, out: Path):
 
 
 def run(cfg, out, *, progress: bool = True, logger: str = "csv", resume: bool = False) -> dict:
-    """``torch-pepper arm``: results.json, curves.png, pairs.png, arm.png in ``out``."""
+    """``torch-pepper arm``: results.json, curves.png, pairs.png, table.md, arm.png in ``out``."""
     out = Path(out)
     finals = FinalMeans(cfg.iterations)
     task = make_task(device=cfg.device, on_iteration=finals)
@@ -83,6 +83,8 @@ def run(cfg, out, *, progress: bool = True, logger: str = "csv", resume: bool = 
     def figures(results: dict) -> None:
         plot_curves(results, out / "curves.png", ylabel="return of the mean policy (max 50)")
         plot_pairs(results, out / "pairs.png")
+        table = results_table(results)
+        atomic_save(lambda p: Path(p).write_text(table), out / "table.md")
 
     results = run_task(task, cfg, out, progress=progress, logger=make_logger(logger, out),
                        after_each=figures, resume=resume)
