@@ -30,6 +30,15 @@ DEFAULTS = {
 }
 
 
+def _latent_dim(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--latent-dim takes an integer or 'auto', not {text!r}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torch-pepper", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -41,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--iterations", type=int, default=d["iterations"], help="updates per trial")
         p.add_argument("--rollouts", type=int, default=d["rollouts"], help="H, rollouts per iteration")
         p.add_argument("--elites", type=int, default=d["elites"], help="k, best rollouts used per update")
-        p.add_argument("--latent-dim", type=int, default=d["latent_dim"], help="n, PePPER's latent dims")
+        p.add_argument("--latent-dim", type=_latent_dim, default=d["latent_dim"],
+                       help="n, PePPER's latent dims, or 'auto' (pruned and grown while learning)")
         p.add_argument("--init-variance", type=float, default=d["init_variance"],
                        help="s0, initial exploration variance per parameter (rad^2)")
         p.add_argument("--variance-floor", type=float, default=d["variance_floor"],

@@ -47,6 +47,11 @@ class _EMLoss(LossModule):
             space (:func:`torch_pepper.functional.exp_reward`). ``None``: the rewards are
             already improper probabilities (``>= 0``) and are used as they are.
         variance_floor: lower bound (rad^2) of every exploration variance after an update.
+        weighting: ``"topk"`` (the thesis: the ``k`` best rollouts, weighted by their
+            reward-to-go ``Q_t``) or ``"reps"`` (episode-based REPS: every kept rollout
+            weighted by ``exp(R_h / eta)``, ``eta`` from the dual of ``KL <= epsilon``,
+            :func:`torch_pepper.functional.reps_temperature`; rewards may be signed).
+        epsilon: the REPS KL bound (only with ``weighting="reps"``).
     """
 
     @dataclass
@@ -70,8 +75,17 @@ class _EMLoss(LossModule):
         elites: int | None = None,
         temperature: float | None = None,
         variance_floor: float = 1e-6,
+        weighting: str = "topk",
+        epsilon: float = 1.0,
     ) -> None:
         super().__init__()
+        if weighting not in ("topk", "reps"):
+            raise ValueError(f"weighting must be 'topk' or 'reps', got {weighting!r}")
+        if weighting == "reps" and temperature is not None:
+            raise ValueError("REPS chooses its own temperature: pass temperature=None with weighting='reps'")
+        if not epsilon > 0:
+            raise ValueError(f"the REPS KL bound epsilon must be > 0, got {epsilon}")
+        self.weighting, self.epsilon = weighting, float(epsilon)
         self.policy = policy
         self.elites = elites
         self.temperature = temperature
@@ -108,24 +122,32 @@ class _EMLoss(LossModule):
         mask = torch.ones_like(r, dtype=torch.bool) if done is None else F.valid_mask(done.reshape(r.shape))
         if keys.mask in td.keys(True):
             mask = mask & td.get(keys.mask).reshape(r.shape)
-        if self.temperature is not None:
-            # masked steps take the smallest valid reward: they cannot set the max (and drop out)
-            fill = torch.where(mask, r, torch.full_like(r, float("inf"))).amin()
-            r = F.exp_reward(torch.where(mask, r, fill), self.temperature)
-        F.check_rewards(torch.where(mask, r, torch.zeros_like(r)))
-        Q = F.reward_to_go(r, mask)  # (*B, H, T)
-        returns = Q[..., 0]  # (*B, H)
+        if self.weighting == "reps":
+            if not torch.isfinite(torch.where(mask, r, torch.zeros_like(r))).all():
+                raise ValueError("reward contains NaN or infinite values: the rollout data is broken")
+            returns = torch.where(mask, r, torch.zeros_like(r)).sum(-1)  # signed returns: (*B, H)
+        else:
+            if self.temperature is not None:
+                # masked steps take the smallest valid reward: they cannot set the max (and drop out)
+                fill = torch.where(mask, r, torch.full_like(r, float("inf"))).amin()
+                r = F.exp_reward(torch.where(mask, r, fill), self.temperature)
+            F.check_rewards(torch.where(mask, r, torch.zeros_like(r)))
+            Q = F.reward_to_go(r, mask)  # (*B, H, T)
+            returns = Q[..., 0]  # (*B, H)
         k = H if self.elites is None else self.elites
         if k > H:
             raise ValueError(f"elites k={k} is more than the {H} rollouts in the batch; lower --elites")
         idx = F.select_elites(returns, k)  # (*B, k)
         pick = lambda x: F.gather_rollouts(x, idx, nb)  # noqa: E731
         flat = lambda x: x.reshape(*x.shape[:nb], k * T, *x.shape[nb + 2 :])  # noqa: E731
+        if self.weighting == "reps":  # every step of rollout h carries the episode's REPS weight
+            R = F.reps_weights(pick(returns), self.epsilon)  # (*B, k)
+            Q = R.unsqueeze(-1) * pick(mask).to(R.dtype)  # (*B, k, T)
+        else:
+            R, Q = pick(returns), pick(Q)
         theta = td.get(keys.theta, None)
         theta = None if theta is None else pick(theta[..., 0, :, :].to(a.dtype))
-        return EMBatch(
-            a=flat(pick(a)), phi=flat(pick(phi)), Q=flat(pick(Q)), R=pick(returns), theta=theta, returns=returns
-        )
+        return EMBatch(a=flat(pick(a)), phi=flat(pick(phi)), Q=flat(Q), R=R, theta=theta, returns=returns)
 
     def _diagnostics(self, batch: EMBatch) -> dict[str, Tensor]:
         return {
@@ -155,6 +177,11 @@ class PePPERLoss(_EMLoss):
     ``estep="new-mean"``) or with the old one as the thesis's pseudo-code has it
     (``estep="old-mean"``), then W (3.20), then D (3.31) or ``sigma^2`` (3.23).
 
+    ``exploration_centre="old-mean"`` (beyond the thesis) measures the exploration for W and
+    D from the mean the rollouts were drawn around, as PoWER and CMA-ES's rank-mu update do:
+    a consistent mean shift then widens the exploration along it instead of shrinking it.
+    With ``latent_dim="auto"`` on the policy, :meth:`adapt_latent_dim` runs after each update.
+
     ``forward(td)``: ``loss_em`` = minus [the weighted marginal log-likelihood
     ``sum Q log N(a; M phi, |phi|^2 (W W^T + D))`` in M, plus the expected complete-data bound
     in W and D with the E-step statistics held fixed] (per learner, summed over learners).
@@ -176,11 +203,61 @@ class PePPERLoss(_EMLoss):
 
     policy: PePPERPolicy
 
-    def __init__(self, policy: PePPERPolicy, *, estep: str = "new-mean", **kwargs) -> None:
+    def __init__(
+        self,
+        policy: PePPERPolicy,
+        *,
+        estep: str = "new-mean",
+        exploration_centre: str = "new-mean",
+        prune_share: float = 0.05,
+        grow_share: float = 0.8,
+        grow_fraction: float = 0.25,
+        patience: int = 5,
+        generator: torch.Generator | None = None,
+        **kwargs,
+    ) -> None:
         super().__init__(policy, **kwargs)
         if estep not in ("new-mean", "old-mean"):
             raise ValueError(f"estep must be 'new-mean' or 'old-mean', got {estep!r}")
-        self.estep = estep
+        if exploration_centre not in ("new-mean", "old-mean"):
+            raise ValueError(f"exploration_centre must be 'new-mean' or 'old-mean', got {exploration_centre!r}")
+        self.estep, self.exploration_centre = estep, exploration_centre
+        if not 0 < prune_share < grow_share < 1:
+            raise ValueError(f"need 0 < prune_share ({prune_share}) < grow_share ({grow_share}) < 1")
+        self.prune_share, self.grow_share = prune_share, grow_share
+        self.grow_fraction, self.patience = grow_fraction, patience
+        self.generator = generator
+
+    @torch.no_grad()
+    def adapt_latent_dim(self) -> None:
+        """``latent_dim="auto"``: prune or grow one column of ``W`` per learner (in place).
+
+        An explained-variance rule with hysteresis on the exploration covariance
+        ``W W^T + D``, with ``W`` first rotated to its principal axes
+        (:func:`~torch_pepper.functional.principal_axes`): the weakest active column is pruned (never the last) when its share
+        ``|w_j|^2 / trace(W W^T + D)`` is below ``prune_share`` -- the latent space has a
+        direction the rewarded samples no longer support; a zero column is grown from ``D``
+        when the noise's share ``trace(D) / trace(W W^T + D)`` is above ``grow_share`` -- the
+        subspace explains too little of what the samples spread over. Between the two nothing
+        changes. After either move the learner waits ``patience`` iterations, so that EM can
+        settle (a new column has time to turn). Both moves keep ``trace(W W^T + D)`` unchanged
+        (:func:`~torch_pepper.functional.prune_latent_column`,
+        :func:`~torch_pepper.functional.grow_latent_column`).
+        """
+        pol = self.policy
+        W, D = F.principal_axes(pol.W.detach(), pol.D.detach())  # columns = principal directions
+        var = F.latent_column_variances(W)  # (*B, n)
+        active = var > 0
+        total = var.sum(-1) + D.sum(-1)  # trace(W W^T + D): (*B,)
+        weakest = torch.where(active, var, torch.full_like(var, float("inf"))).amin(-1)
+        calm = pol.cooldown == 0
+        prune = (weakest < self.prune_share * total) & (active.sum(-1) > 1) & calm
+        grow = ~prune & calm & (D.sum(-1) > self.grow_share * total) & (active.sum(-1) < W.shape[-1])
+        W, D = F.prune_latent_column(W, D, prune)
+        W, D = F.grow_latent_column(W, D, grow, self.grow_fraction, self.generator)
+        pol.W.copy_(W)
+        pol.D.copy_(D)
+        pol.cooldown.copy_(torch.where(grow | prune, self.patience, (pol.cooldown - 1).clamp_min(0)))
 
     def exploration_variance(self) -> Tensor:
         pol = self.policy
@@ -194,8 +271,12 @@ class PePPERLoss(_EMLoss):
         M_old, W_old, D_old = pol.M.detach(), pol.W.detach(), pol.D.detach()
         M = F.mean_update(a, phi, Q)  # (3.16)
         M_e = M if self.estep == "new-mean" else M_old
-        Ez, C = F.pepper_e_step(a - phi @ M_e.transpose(-1, -2), W_old, D_old)  # (3.12, 3.13)
-        r = a - phi @ M.transpose(-1, -2)
+        if self.exploration_centre == "old-mean":  # exploration as drawn, around the old mean
+            M_e = M_old
+        r = a - phi @ M_e.transpose(-1, -2)
+        Ez, C = F.pepper_e_step(r, W_old, D_old)  # (3.12, 3.13)
+        if self.exploration_centre == "new-mean":
+            r = a - phi @ M.transpose(-1, -2)
         w, phi_sq = F.feature_weights(Q, phi)
         S_rr, S_rz, S_zz = F.latent_moments(r, Ez, C, w, phi_sq)
         W = F.pepper_w_update(S_rz, S_zz)  # (3.20)
@@ -206,7 +287,10 @@ class PePPERLoss(_EMLoss):
         pol.M.copy_(M)
         pol.W.copy_(W)
         pol.D.copy_(D)
-        return TensorDict(self._diagnostics(batch), batch_size=pol.batch_shape)
+        diagnostics = self._diagnostics(batch)
+        if pol.auto_latent:
+            self.adapt_latent_dim()
+        return TensorDict(diagnostics, batch_size=pol.batch_shape)
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         pol, batch = self.policy, self.prepare(td)
@@ -215,7 +299,8 @@ class PePPERLoss(_EMLoss):
         M_e, W_e, D_e = ref if ref is not None else (pol.M.detach(), pol.W.detach(), pol.D.detach())
         Ez, C = F.pepper_e_step(a - phi @ M_e.transpose(-1, -2), W_e, D_e)
         marginal = F.pepper_marginal_log_likelihood(a, phi, Q, pol.M, W_e, D_e)
-        r = a - phi @ pol.M.detach().transpose(-1, -2)
+        centre = M_e if self.exploration_centre == "old-mean" else pol.M.detach()
+        r = a - phi @ centre.transpose(-1, -2)
         bound = F.pepper_expected_log_likelihood(r, phi, Q, Ez, C, pol.W, pol.D)
         out = {"loss_em": -(marginal + bound).sum()}
         out.update(self._diagnostics(batch))

@@ -107,7 +107,10 @@ class PePPERPolicy(_EpisodicPolicy):
     action is ``N(M phi, |phi|^2 (W W^T + D))`` (3.8, 3.26): :meth:`distribution`.
 
     Args:
-        action_dim: ``d``. feature_dim: ``p``. latent_dim: ``n <= d``.
+        action_dim: ``d``. feature_dim: ``p``. latent_dim: ``n <= d``, or ``"auto"``: ``W``
+            gets ``max_latent_dim`` columns (default ``d``), all active at the start, and
+            :class:`~torch_pepper.PePPERLoss` prunes and regrows them while learning (a pruned
+            column is zero; :attr:`active_latent_dims` counts the others, per learner).
         noise: ``"diagonal"`` (Alg. 2: ``D`` is ``(*B, d)``) or ``"isotropic"`` (Alg. 1: one
             ``sigma^2``, stored as ``D`` of shape ``(*B, 1)``).
         init_variance: total initial exploration ``s0`` per parameter (rad^2), split half into
@@ -132,13 +135,14 @@ class PePPERPolicy(_EpisodicPolicy):
         *,
         action_dim: int,
         feature_dim: int,
-        latent_dim: int,
+        latent_dim: int | str,
         noise: str = "diagonal",
         init_variance: float = DEFAULT_INIT_VARIANCE,
         batch_shape: Sequence[int] = (),
         generator: torch.Generator | None = None,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
+        max_latent_dim: int | None = None,
     ) -> None:
         super().__init__(
             action_dim=action_dim,
@@ -148,6 +152,13 @@ class PePPERPolicy(_EpisodicPolicy):
             dtype=dtype,
             device=device,
         )
+        self.auto_latent = latent_dim == "auto"
+        if self.auto_latent:
+            if noise != "diagonal":
+                raise ValueError("latent_dim='auto' needs noise='diagonal' (a pruned column's variance moves into D)")
+            latent_dim = action_dim if max_latent_dim is None else max_latent_dim
+        elif isinstance(latent_dim, str):
+            raise ValueError(f"latent_dim must be an int or 'auto', got {latent_dim!r}")
         if noise not in ("diagonal", "isotropic"):
             raise ValueError(f"noise must be 'diagonal' or 'isotropic', got {noise!r}")
         if not 1 <= latent_dim <= action_dim:
@@ -163,6 +174,13 @@ class PePPERPolicy(_EpisodicPolicy):
         self.W = nn.Parameter(W0)
         nd = action_dim if noise == "diagonal" else 1
         self.D = nn.Parameter(torch.full((*self.batch_shape, nd), s0 / 2, **self._factory))
+        # iterations until an auto-dim learner may prune again (set when a column is grown)
+        self.register_buffer("cooldown", torch.zeros(self.batch_shape, dtype=torch.long, device=device))
+
+    @property
+    def active_latent_dims(self) -> Tensor:
+        """Number of non-zero columns of ``W`` per learner, ``(*B,)``."""
+        return ((self.W.detach() ** 2).sum(-2) > 0).sum(-1)
 
     @property
     def noise_diag(self) -> Tensor:

@@ -57,7 +57,7 @@ class RunConfig:
     iterations: int
     rollouts: int
     elites: int
-    latent_dim: int
+    latent_dim: int | str
     init_variance: float
     seed: int = 0
     device: str = "cpu"
@@ -191,8 +191,8 @@ def run_algorithm(
             history.setdefault(f"{k}_std", []).append(sd)
             if logger is not None:
                 logger.log_scalar(f"{algo}/{k}_mean", mu, step=it)
-        if hasattr(search, "policy") and hasattr(search.policy, "latent_dim"):
-            latent.append(int(search.policy.W.shape[-1]))
+        if hasattr(search, "policy") and hasattr(search.policy, "active_latent_dims"):
+            latent.append(float(search.policy.active_latent_dims.double().mean()))  # mean over trials
         return {k: v.double().cpu().tolist() for k, v in m.items()}
 
     def save(it: int, final: dict) -> None:

@@ -31,7 +31,14 @@ ALGORITHMS = (
     "power-full",
     "power-joint",
     "cmaes",
+    "pepper-adaptive",
 )
+
+#: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): REPS
+#: weighting of all rollouts with this KL bound, exploration measured from the old mean,
+#: and this many latent dims (at most ``d``).
+ADAPTIVE_EPSILON = 1.0
+ADAPTIVE_LATENT_DIM = 3
 
 
 def episode_returns(td: TensorDictBase, reward_key=("next", "reward")) -> Tensor:
@@ -166,7 +173,7 @@ def make_search(
     rollouts: int,
     elites: int,
     init_variance: float,
-    latent_dim: int = 1,
+    latent_dim: int | str = 1,
     temperature: float | None = None,
     variance_floor: float = 1e-6,
     estep: str = "new-mean",
@@ -177,6 +184,10 @@ def make_search(
 ):
     """Build one of :data:`ALGORITHMS` with the shared settings (the baselines are never
     weakened: they get the same rollouts, elites and initial exploration).
+
+    ``latent_dim``: PePPER's ``n`` or ``"auto"``. ``pepper-adaptive`` ignores ``elites``,
+    ``temperature`` and a numeric ``latent_dim`` (it uses :data:`ADAPTIVE_LATENT_DIM`) and takes
+    ``"auto"`` to adapt its dimension.
 
     ``mean0``: optional ``(*B, d, p)`` initial mean (default zero).
     """
@@ -192,10 +203,15 @@ def make_search(
     if algo == "cmaes":
         return CMAESSearch(mean0, init_variance=init_variance, rollouts=rollouts, elites=elites, seed=seed)
     loss_kw = dict(elites=elites, temperature=temperature, variance_floor=variance_floor)
-    if algo.startswith("pepper"):
+    if algo == "pepper-adaptive":
+        n = ADAPTIVE_LATENT_DIM if latent_dim == "auto" else min(ADAPTIVE_LATENT_DIM, action_dim)
+        policy = PePPERPolicy(latent_dim=latent_dim if latent_dim == "auto" else n, generator=generator, **common)
+        loss = PePPERLoss(policy, elites=None, weighting="reps", epsilon=ADAPTIVE_EPSILON,
+                          exploration_centre="old-mean", variance_floor=variance_floor, generator=generator)
+    elif algo.startswith("pepper"):
         noise = "isotropic" if algo == "pepper-isotropic" else "diagonal"
         policy = PePPERPolicy(latent_dim=latent_dim, noise=noise, generator=generator, **common)
-        loss = PePPERLoss(policy, estep=estep, **loss_kw)
+        loss = PePPERLoss(policy, estep=estep, generator=generator, **loss_kw)
     else:
         policy = PoWERPolicy(covariance=algo.split("-", 1)[1], **common)
         loss = PoWERLoss(policy, **loss_kw)
