@@ -40,3 +40,13 @@ def test_bukin_default_run_reaches_the_ridge_aligned(tmp_path):
     assert all(map(lambda v: v == v, final["f"]))  # no NaN
     assert statistics.median(final["f"]) <= 0.5
     assert sum(a <= 10.0 for a in final["angle_deg"]) >= 8
+
+
+def test_bukin_auto_latent_dim_falls_to_one_on_the_ridge(tmp_path):
+    assert main(["bukin", "--latent-dim", "auto", "--out", str(tmp_path), "--no-progress"]) == 0
+    e = json.loads((tmp_path / "results.json").read_text())["algorithms"]["pepper"]
+    dims = e["latent_dim"]
+    assert dims[0] == 2.0 and len(dims) == 101
+    assert statistics.mean(dims[50:]) <= 1.5  # mostly one direction once on the ridge
+    assert statistics.median(e["final"]["f"]) <= 1.0
+    assert (tmp_path / "latent_dim.png").stat().st_size > 5_000

@@ -79,6 +79,27 @@ def plot_pairs(results: dict, path: Path, *, lead: str = "pepper", metric: str =
     plt.close(fig)
 
 
+def plot_latent_dims(results: dict, path: Path) -> bool:
+    """The latent dimension per iteration (mean over trials) of every algorithm whose
+    dimension changed (``latent_dim="auto"``); returns False (and writes nothing) if none did."""
+    changing = {k: e["latent_dim"] for k, e in results["algorithms"].items()
+                if len(set(e.get("latent_dim", []))) > 1}
+    if not changing:
+        return False
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.4))
+    for name, dims in changing.items():
+        ax.plot(range(len(dims)), dims, color=COLORS.get(name), lw=1.8, label=name)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("latent dimension (mean over trials)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    atomic_save(lambda p: fig.savefig(p, dpi=120, format="png"), path)
+    plt.close(fig)
+    return True
+
+
 def results_table(results: dict, iterations=(1, 10, 19, 50, 100, 200), metric: str = "return") -> str:
     """A markdown table of ``metric`` mean +- std over trials at the given iterations."""
     algos = results["algorithms"]

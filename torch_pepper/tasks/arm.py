@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 from ..envs.arm import ArmTrackingEnv, draw_arm, ellipse_target
-from ..plotting import plot_curves, plot_pairs, results_table
+from ..plotting import plot_curves, plot_latent_dims, plot_pairs, results_table
 from ..runner import Task, atomic_save, run_task
 
 __all__ = ["make_task", "run", "plot_arm"]
@@ -83,6 +83,7 @@ def run(cfg, out, *, progress: bool = True, logger: str = "csv", resume: bool = 
     def figures(results: dict) -> None:
         plot_curves(results, out / "curves.png", ylabel="return of the mean policy (max 50)")
         plot_pairs(results, out / "pairs.png")
+        plot_latent_dims(results, out / "latent_dim.png")
         table = results_table(results)
         atomic_save(lambda p: Path(p).write_text(table), out / "table.md")
 

@@ -173,6 +173,9 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False) -> dict:
     task = make_task(recorder, device=cfg.device)
     task.temperature = cfg.extra.setdefault("temperature", TEMPERATURE)
     results = run_task(task, cfg, Path(out), progress=progress, resume=resume)
+    from ..plotting import plot_latent_dims
+
+    plot_latent_dims(results, Path(out) / "latent_dim.png")
     for algo, frames in recorder.frames.items():
         plot_fig410(frames, Path(out) / f"fig410_{algo}.png", title=f"{algo} on the sixth Bukin function (trial 0)")
     return results
