@@ -56,9 +56,13 @@ def main(argv=None) -> None:
             t_start = time.perf_counter() - t0
             med, runs, out = _time(pool.episode, thetas)
             same = all(torch.equal(ref[k], out[k]) for k in ref.keys(True, True))
+            t0 = time.perf_counter()
+            pool.episode(thetas[-1][:1])  # one mean policy: idle padded slots, no restart
+            t_mean = time.perf_counter() - t0
         medians[workers] = med
         print(f"{workers} worker(s): {med:6.2f} s/iteration  (runs {', '.join(f'{t:.2f}' for t in runs)}; "
-              f"start-up {t_start:.1f} s; bit-identical to in-process: {same})")
+              f"start-up {t_start:.1f} s; one mean-policy episode {t_mean:.2f} s; "
+              f"bit-identical to in-process: {same})")
     print(f"speed-up of 2 workers over 1: {medians[1] / medians[2]:.2f}x; "
           f"goal <= 5 s/iteration: {'met' if medians[2] <= 5.0 else 'NOT met'}")
 

@@ -193,6 +193,16 @@ def test_worker_pool_bit_identical_and_dead_worker_named():
             assert torch.equal(single[key], par[key]), key
         pids = pool.worker_pids
         assert len(pids) == 2 and all(pid != os.getpid() for pid in pids)
+        # a smaller call (the mean policies' evaluation) reuses the workers: idle padded slots;
+        # equal to the episode alone in a fresh env bit for bit, to the same episode run after
+        # another one in the same client to ~1e-7 m, 1e-5 relative in the reward (pybullet keeps some solver state across
+        # restoreState)
+        small = pool.episode(theta[1:2])
+        assert pool.worker_pids == pids
+        alone = NaoOneLegEnv([1]).episode(theta[1:2])
+        for key in single.keys(True, True):
+            assert torch.equal(alone[key], small[key]), key
+            torch.testing.assert_close(single[1:2][key], small[key], atol=1e-6, rtol=1e-4)
         os.kill(pids[1], signal.SIGKILL)
         time.sleep(0.3)
         with pytest.raises(RuntimeError, match=rf"worker 1 \(pid {pids[1]}"):
@@ -209,6 +219,21 @@ def test_render_pose_and_grid(env1, tmp_path):
     assert lifted.shape == img.shape and not np.array_equal(lifted, img)
     path = save_pose_grid(tmp_path / "grid.png", [img, lifted], ["stand", "lift"])
     assert os.path.getsize(path) > 1000
+
+
+def test_idle_slot_simulates_nothing(env1):
+    sim = env1.sim
+    el = sim.new_element()
+    obs = sim.advance(el, np.full(26, np.nan))
+    assert el.done and obs["reward"] == 0.0 and not obs["fallen"] and el.state_id is None
+
+
+def test_sole_heights_agree(env1):
+    sim = env1.sim
+    p.restoreState(sim.stand_state, physicsClientId=sim.cid)
+    low, centre, top = sim.left_sole_heights()
+    assert low == pytest.approx(sim.left_foot_height()) and centre == pytest.approx(sim.left_sole_centre_height())
+    assert low <= centre <= top < low + 0.01  # standing: the sole is flat
 
 
 def test_sim_rejects_short_hold():

@@ -264,15 +264,10 @@ def run_task(
             f"the checkpoint in {out} was made with another configuration:\n{state['config']}\n"
             f"vs now\n{_config_dict(cfg)}\nresume with the same options (or a new --out)"
         )
+    config = _config_dict(cfg)
+    config.update(config.pop("extra"))
     results: dict[str, Any] = state["results"] if state is not None else {
-        "task": task.name,
-        "config": {
-            "algos": list(cfg.algos), "trials": cfg.trials, "iterations": cfg.iterations,
-            "rollouts": cfg.rollouts, "elites": cfg.elites, "latent_dim": cfg.latent_dim,
-            "init_variance": cfg.init_variance, "seed": cfg.seed, "device": cfg.device,
-            "variance_floor": cfg.variance_floor, "estep": cfg.estep, **cfg.extra,
-        },
-        "algorithms": {},
+        "task": task.name, "config": config, "algorithms": {}
     }
     last = [time.monotonic()]
 

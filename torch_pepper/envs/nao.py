@@ -57,9 +57,11 @@ at every step): ``r = exp(score / reward_scale)`` with ``reward_scale`` = 0.01 m
 
 - no fall: ``score = mean_hold(h_low) + centre_weight * mean_hold(h_centre)
   + head_weight * min(0, h_head_end - h_head_stand)``, where ``h_low``/``h_centre`` are the
-  lowest point and the centre of the left sole above the ground, averaged over the hold
+  lowest point and the centre of the left sole above the ground, each capped at
+  ``height_cap`` = 6 cm (twice the 3 cm of a success) and averaged over the hold
   (so a foot that is lifted *and kept up* scores, and a foot that tilts off the ground
-  earns a little before it is fully up; ``centre_weight`` = 0.25), and the head term
+  earns a little before it is fully up; ``centre_weight`` = 0.25; an optional
+  ``top_weight`` (default 0) adds the sole's highest point the same way), and the head term
   (weight 0.5) only punishes a head lower than when standing (crouching, sagging): a
   reward for raising the head would pull the search towards stretched knees, which
   does nothing for the lift;
@@ -69,8 +71,16 @@ at every step): ``r = exp(score / reward_scale)`` with ``reward_scale`` = 0.01 m
   fall is better) so that EM has something to follow if every rollout falls.
 
 Each centimetre of sustained foot height multiplies the weight by e; with 5 elites of 20
-that focuses the update on the best lifts without discarding the others. The scale and
-weights are constructor arguments.
+that focuses the update on the best lifts without discarding the others. The cap is what
+makes the learned stance safe: without it (measured, 10 trials of ``torch-pepper nao``,
+``height_cap=inf``) the reward keeps growing with the foot height, the search keeps
+pushing the foot up towards the edge of balance, and the mean policy of 3 of 10 trials
+fell at iteration 16 (4/10 successes). With the cap a higher foot earns nothing, so the
+elites differ in the head term (upright, not crouched) and in not falling. The scale,
+weights and cap are constructor arguments.
+
+An all-NaN action row marks an idle slot (the padding of :class:`NaoRolloutPool`): nothing
+is simulated, the element is done at once with reward 0.
 
 Batches: ``batch_size = [*B]`` (e.g. ``[H]`` or ``[trials, H]``) of independent robots,
 simulated one after another in the env's own pybullet client (each element's state is a
@@ -204,6 +214,8 @@ class NaoSim:
         check_every: int = 4,
         reward_scale: float = 0.01,
         centre_weight: float = 0.25,
+        top_weight: float = 0.0,
+        height_cap: float = 0.06,
         head_weight: float = 0.5,
         fall_score: float = -0.1,
     ) -> None:
@@ -221,6 +233,8 @@ class NaoSim:
         self.check_every = int(check_every)
         self.reward_scale = float(reward_scale)
         self.centre_weight = float(centre_weight)
+        self.top_weight = float(top_weight)
+        self.height_cap = float(height_cap)
         self.head_weight = float(head_weight)
         self.fall_score = float(fall_score)
         self.n_move = max(1, round(self.step_seconds / self.time_step))
@@ -333,6 +347,13 @@ class NaoSim:
         z = pos[2] + pts @ rot[2]
         return float(z.min())
 
+    def left_sole_heights(self) -> tuple[float, float, float]:
+        """m: lowest point, centre and highest point of the left sole above the ground."""
+        ls = p.getLinkState(self.robot, self.l_foot, computeForwardKinematics=1, **self._k())
+        up = np.array(p.getMatrixFromQuaternion(ls[5])).reshape(3, 3)[2]
+        z = ls[4][2] + self._sole_corners @ up
+        return float(z.min()), float(ls[4][2] + self._sole_centre @ up), float(z.max())
+
     def left_foot_height(self) -> float:
         """m: lowest point of the left sole above the ground."""
         return self._sole_height(self.l_foot)
@@ -430,6 +451,10 @@ class NaoSim:
         """
         if el.done:
             return dict(el.obs, reward=0.0)
+        offsets = np.asarray(offsets, dtype=np.float64)
+        if np.isnan(offsets).all():  # an idle (padding) slot of NaoRolloutPool: simulate nothing
+            el.done = True
+            return dict(el.obs, reward=0.0)
         k = self._k()
         p.restoreState(el.state_id if el.state_id is not None else self.stand_state, **k)
         q0 = el.targets
@@ -451,15 +476,17 @@ class NaoSim:
         if last and not fallen:
             self._command(q1)
             run = best = 0
-            low_sum = centre_sum = 0.0
+            low_sum = centre_sum = top_sum = 0.0
             n_meas = 0
             for j in range(1, self.n_hold + 1):
                 p.stepSimulation(**k)
-                h = self.left_foot_height()
+                h, hc, ht = self.left_sole_heights()
                 run = run + 1 if h >= LIFT_HEIGHT else 0
                 best = max(best, run)
-                low_sum += h
-                centre_sum += self.left_sole_centre_height()
+                cap = self.height_cap
+                low_sum += min(h, cap)
+                centre_sum += min(hc, cap)
+                top_sum += min(ht, cap)
                 n_meas += 1
                 if j % self.check_every == 0 or j == self.n_hold:
                     fallen, blowup = self._check()
@@ -480,6 +507,7 @@ class NaoSim:
                 score = (
                     low_sum / n_meas
                     + self.centre_weight * centre_sum / n_meas
+                    + self.top_weight * top_sum / n_meas
                     + self.head_weight * min(0.0, head - self.stand_head_height)
                 )
                 reward = math.exp(min(score / self.reward_scale, 80.0))
@@ -728,11 +756,18 @@ class NaoRolloutPool:
     """Spread :meth:`NaoOneLegEnv.episode` over ``workers`` processes (torchrl ParallelEnv).
 
     Each worker process owns one :class:`NaoOneLegEnv` of batch ``[m]`` (``m = ceil(N /
-    workers)`` for ``N`` episodes; the last worker's spare slots run zero parameters and
-    are dropped) with its own pybullet client, connected inside the worker. The actions
+    workers)`` for the largest ``N`` episodes asked for so far) with its own pybullet
+    client, connected inside the worker. Episode ``i`` of a call with ``N`` episodes runs
+    on worker ``i // ceil(N / workers)``; spare slots get all-NaN actions, which the env
+    treats as idle (nothing simulated), so a smaller call (e.g. evaluating the mean
+    policies between iterations) neither restarts the workers nor pays for the padding. The actions
     are computed in this process exactly as :meth:`NaoOneLegEnv.episode` computes them and
     every robot starts from the same saved standing state, so the result is bit-identical
-    to the single-process ``episode``.
+    to the single-process ``episode`` of the same batch. (An episode's result can depend
+    at the 1e-7 level -- ~1e-5 relative in the exponential reward -- on which episode the
+    same pybullet client simulated just before it: ``restoreState`` keeps some solver
+    state. A small call, whose episodes run alone in their workers, equals each episode
+    run alone in a fresh env bit for bit.)
 
     ``use_buffers=False`` makes the parent block on the pipes instead of spin-polling
     shared memory (on a 2-core machine a spinning parent steals a worker's core).
@@ -779,7 +814,7 @@ class NaoRolloutPool:
 
     def start(self, rollouts: int) -> None:
         """Start the workers for episodes of ``rollouts`` robots (done lazily otherwise)."""
-        penv = self._ensure(math.ceil(rollouts / self.workers))
+        penv = self._ensure(max(math.ceil(rollouts / self.workers), self._batch or 0))
         if penv.is_closed:
             penv.start()
 
@@ -836,12 +871,16 @@ class NaoRolloutPool:
         theta = torch.as_tensor(theta)
         batch = tuple(theta.shape[:-2])
         n = int(math.prod(batch))
-        m = math.ceil(n / self.workers)
+        c = math.ceil(n / self.workers)  # active slots per worker
+        # keep the workers of the largest batch so far: smaller calls (the mean policy's
+        # evaluation between iterations) fill the spare slots with idle all-NaN actions,
+        # which simulate nothing, instead of restarting the workers at another size
+        m = max(c, self._batch or 0)
         phi = self._features(torch.arange(1, NUM_STEPS + 1)).to(theta.dtype)
         actions = torch.einsum("...dp,tp->...td", theta, phi).to(torch.float32).reshape(n, NUM_STEPS, -1)
-        padded = torch.zeros(self.workers * m, NUM_STEPS, actions.shape[-1], dtype=torch.float32)
-        padded[:n] = actions
-        padded = padded.reshape(self.workers, m, NUM_STEPS, -1)
+        padded = torch.full((self.workers, m, NUM_STEPS, actions.shape[-1]), float("nan"))
+        slot = torch.arange(n)
+        padded[slot // c, slot % c] = actions
         penv = self._ensure(m)
         try:
             if penv.is_closed:
@@ -864,7 +903,7 @@ class NaoRolloutPool:
         except Exception as exc:  # noqa: BLE001 - broken pipe, EOF from a dead worker
             self._fail(exc)
             raise
-        out = torch.stack(steps, dim=-1).reshape(self.workers * m, NUM_STEPS)[:n]
+        out = torch.stack(steps, dim=-1)[slot // c, slot % c]  # [n, T]
         out = out.reshape(*batch, NUM_STEPS)
         out.names = [None] * len(batch) + ["time"]
         out.set(
