@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-from .search import ALGORITHMS
+from .search import ALGORITHMS, COMPARISON
 from .tasks import bukin as _bukin
 from .tasks import nao as _nao
 
@@ -20,7 +20,7 @@ DEG2 = (math.pi / 180.0) ** 2
 
 #: per command: algos, trials, iterations, rollouts, elites, latent_dim, init_variance (rad^2)
 DEFAULTS = {
-    "arm": dict(algos=",".join(ALGORITHMS), trials=30, iterations=200, rollouts=50, elites=25,
+    "arm": dict(algos=",".join(COMPARISON), trials=30, iterations=200, rollouts=50, elites=25,
                 latent_dim=11, init_variance=15 * DEG2, variance_floor=1e-6),
     "nao": dict(algos="pepper", trials=1, iterations=30, rollouts=20, elites=5,
                 latent_dim=_nao.LATENT_DIM, init_variance=_nao.INIT_VARIANCE,

@@ -20,7 +20,7 @@ from torch import Tensor
 from .objectives import PePPERLoss, PoWERLoss
 from .policies import PePPERPolicy, PoWERPolicy
 
-__all__ = ["ALGORITHMS", "EMSearch", "CMAESSearch", "make_search", "episode_returns"]
+__all__ = ["ALGORITHMS", "COMPARISON", "EMSearch", "CMAESSearch", "make_search", "episode_returns"]
 
 #: The algorithm names of the command line and results.json.
 ALGORITHMS = (
@@ -33,6 +33,9 @@ ALGORITHMS = (
     "cmaes",
     "pepper-adaptive",
 )
+
+#: The seven algorithms of the thesis's comparison (DESIGN), run by ``torch-pepper arm``.
+COMPARISON = ALGORITHMS[:7]
 
 #: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): REPS
 #: weighting of all rollouts with this KL bound, exploration measured from the old mean,
