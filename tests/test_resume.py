@@ -93,3 +93,19 @@ def test_atomic_write_keeps_the_old_file_when_interrupted(tmp_path):
         atomic_write_json(path, {"a": Boom()})
     assert json.loads(path.read_text()) == {"a": 1}
     assert list(tmp_path.iterdir()) == [path]
+
+
+class Crash(Interrupt):
+    def __call__(self, algo, iteration, search, td):
+        if algo == self.algo and iteration == self.at:
+            raise RuntimeError("simulator died")
+
+
+def test_a_failing_algorithm_leaves_its_results_so_far(tmp_path):
+    with pytest.raises(RuntimeError, match="simulator died"):
+        run_task(make_task(num_joints=5, on_iteration=Crash("cmaes", 4)), config(), tmp_path, progress=False)
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["error"] == "RuntimeError: simulator died"
+    assert len(res["algorithms"]["pepper"]["return_mean"]) == 11 and "partial" not in res["algorithms"]["pepper"]
+    cut = res["algorithms"]["cmaes"]
+    assert cut["partial"] is True and cut["iterations_done"] == 3 and len(cut["return_mean"]) == 4

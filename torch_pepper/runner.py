@@ -204,7 +204,11 @@ def run_algorithm(
                 "hook": hook.state_dict() if hook is not None and hasattr(hook, "state_dict") else None,
             })
 
-    final = resume["final"] if resume is not None else record(0)
+    if resume is not None:
+        final = resume["final"]
+    else:
+        final = record(0)
+        save(0, final)
     bar = tqdm(range(done, cfg.iterations), desc=f"{task.name}:{algo}", disable=not progress,
                leave=False, initial=done, total=cfg.iterations)
     for it in bar:
@@ -255,7 +259,9 @@ def run_task(
     RNG states) is written atomically after an iteration once ``checkpoint_every`` seconds
     have passed since the last one (``cfg.checkpoint_every``; 0: after every iteration), and at the end of every
     algorithm. ``resume=True`` continues from it; the run then ends with the results of an
-    uninterrupted run with the same seed (``seconds`` aside).
+    uninterrupted run with the same seed (``seconds`` aside). If an algorithm raises,
+    ``results.json`` keeps the finished algorithms and the running one's iterations so far
+    under ``"partial": true``, with the error under ``"error"``, before the error propagates.
     """
     out = Path(out)
     state = load_checkpoint(out) if resume else None
@@ -269,9 +275,10 @@ def run_task(
     results: dict[str, Any] = state["results"] if state is not None else {
         "task": task.name, "config": config, "algorithms": {}
     }
-    last = [time.monotonic()]
+    last, latest = [time.monotonic()], [None]
 
     def save(current: dict | None, force: bool = False) -> None:
+        latest[0] = current
         if not force and time.monotonic() - last[0] < cfg.checkpoint_every:
             return
         payload = {"config": _config_dict(cfg), "results": results, "current": current}
@@ -282,11 +289,26 @@ def run_task(
         if algo in results["algorithms"]:
             continue  # finished before the interruption
         partial = state["current"] if state is not None and state["current"] and state["current"]["algo"] == algo else None
-        results["algorithms"][algo] = run_algorithm(
-            task, algo, cfg, progress=progress, logger=logger, resume=partial, checkpoint=save
-        )
+        try:
+            results["algorithms"][algo] = run_algorithm(
+                task, algo, cfg, progress=progress, logger=logger, resume=partial, checkpoint=save
+            )
+        except Exception as exc:  # keep what was learned: results.json says how far it got and why
+            _save_broken_run(out, results, latest[0], exc)
+            raise
         atomic_write_json(out / "results.json", results)
         save(None, force=True)
         if after_each is not None:
             after_each(results)
     return results
+
+
+def _save_broken_run(out: Path, results: dict, current: dict | None, exc: Exception) -> None:
+    """``results.json`` of a run that stopped on an error: the finished algorithms, the
+    running one's iterations so far (``"partial": true``), and ``"error"``."""
+    broken = dict(results, algorithms=dict(results["algorithms"]), error=f"{type(exc).__name__}: {exc}")
+    if current is not None:
+        broken["algorithms"][current["algo"]] = dict(
+            current["history"], final=current["final"], partial=True, iterations_done=current["iteration"]
+        )
+    atomic_write_json(out / "results.json", broken)
