@@ -9,7 +9,7 @@ from ..policies import THETA_KEY
 from .arm import ArmTrackingEnv
 from .bukin import BukinEnv, bukin6
 
-__all__ = ["ArmTrackingEnv", "BukinEnv", "NaoOneLegEnv", "bukin6", "episodic_exploration"]
+__all__ = ["ArmTrackingEnv", "BukinEnv", "NaoOneLegEnv", "SeededEnvFactory", "bukin6", "episodic_exploration"]
 
 
 def episodic_exploration(env: EnvBase, policy) -> TransformedEnv:
@@ -21,6 +21,26 @@ def episodic_exploration(env: EnvBase, policy) -> TransformedEnv:
     """
     spec = Unbounded(shape=(policy.action_dim, policy.feature_dim), dtype=policy.M.dtype, device=env.device)
     return TransformedEnv(env, Compose(InitTracker(), TensorDictPrimer({THETA_KEY: spec}, expand_specs=True)))
+
+
+class SeededEnvFactory:
+    """An env factory that first seeds torch's global generator: one per collector worker.
+
+    Worker processes start from the same RNG state, so an :class:`~torch_pepper.EpisodicActor`
+    without its own generator would draw the same exploration in every worker. Give each
+    worker ``SeededEnvFactory(make_env, seed=i)``: the env is built inside the worker, so the
+    seed lands there (picklable, for ``MultiSyncCollector`` and torchrl's distributed
+    collectors alike).
+    """
+
+    def __init__(self, make_env, seed: int) -> None:
+        self.make_env, self.seed = make_env, int(seed)
+
+    def __call__(self) -> EnvBase:
+        import torch
+
+        torch.manual_seed(self.seed)
+        return self.make_env()
 
 
 def __getattr__(name: str):
