@@ -1,7 +1,6 @@
 """Rollouts through torchrl's distributed collector backend (torch.distributed), with local
 worker processes started by its "mp" launcher -- the same code spreads over several hosts."""
 
-import functools
 import socket
 
 import torch

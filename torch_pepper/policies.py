@@ -96,9 +96,6 @@ class _EpisodicPolicy(nn.Module):
         """Draw each rollout's exploration once: ``(*B, *R, d, p)`` with ``R = num_rollouts``."""
         raise NotImplementedError
 
-    def _mean_loc(self, features: Tensor) -> Tensor:
-        return self.forward(features)
-
 
 class PePPERPolicy(_EpisodicPolicy):
     """PePPER's latent-space policy, ``Theta = M + W Z^T + E`` (3.4, 3.24).
