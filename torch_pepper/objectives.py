@@ -114,10 +114,9 @@ class _EMLoss(LossModule):
         if phi.shape[-1] != pol.feature_dim or phi.dim() != nb + 3:
             raise ValueError(f"features have shape {tuple(phi.shape)}; expected [*B, H, T, p={pol.feature_dim}]")
         r = td.get(keys.reward)
-        r = r.reshape(r.shape[: nb + 2]) if r.numel() == td.numel() else None
-        if r is None:
-            raise ValueError(f"reward must hold one value per step [*B, H, T, 1]; got {tuple(td.get(keys.reward).shape)}")
-        r = r.to(a.dtype)
+        if r.numel() != td.numel():
+            raise ValueError(f"reward must hold one value per step [*B, H, T, 1]; got {tuple(r.shape)}")
+        r = r.reshape(td.batch_size).to(a.dtype)
         done = td.get(keys.done, None)
         mask = torch.ones_like(r, dtype=torch.bool) if done is None else F.valid_mask(done.reshape(r.shape))
         if keys.mask in td.keys(True):
