@@ -66,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--resume", type=Path, default=None, help="continue the run in this folder")
         p.add_argument("--no-progress", action="store_true", help="no progress bars")
         p.add_argument("--checkpoint-every", type=float, default=2.0,
-                       help="seconds between checkpoints (0: after every iteration)")
+                       help="least seconds between checkpoints, at least 10x the time one takes (0: after every iteration)")
         if name == "arm":
             p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"],
                            help="torchrl logger for the per-iteration metrics (written under --out)")

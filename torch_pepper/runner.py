@@ -256,8 +256,9 @@ def run_task(
     """Run every algorithm of ``cfg``; write ``out/results.json`` after each one.
 
     A checkpoint (``out/checkpoint.pt``: results so far, the running algorithm's search and
-    RNG states) is written atomically after an iteration once ``checkpoint_every`` seconds
-    have passed since the last one (``cfg.checkpoint_every``; 0: after every iteration), and at the end of every
+    RNG states) is written atomically after an iteration once ``cfg.checkpoint_every``
+    seconds, and at least ten times the last checkpoint's own duration, have passed since the
+    last one (``checkpoint_every=0``: after every iteration), and at the end of every
     algorithm. ``resume=True`` continues from it; the run then ends with the results of an
     uninterrupted run with the same seed (``seconds`` aside). If an algorithm raises,
     ``results.json`` keeps the finished algorithms and the running one's iterations so far
@@ -275,15 +276,20 @@ def run_task(
     results: dict[str, Any] = state["results"] if state is not None else {
         "task": task.name, "config": config, "algorithms": {}
     }
-    last, latest = [time.monotonic()], [None]
+    last, cost, latest = [time.monotonic()], [0.0], [None]
 
     def save(current: dict | None, force: bool = False) -> None:
         latest[0] = current
-        if not force and time.monotonic() - last[0] < cfg.checkpoint_every:
+        # at most every checkpoint_every s, and spending at most ~10 % of the run on it
+        # (30 CMA-ES states of 494 dims are ~180 MB a checkpoint)
+        wait = cfg.checkpoint_every and max(cfg.checkpoint_every, 10 * cost[0])
+        if not force and time.monotonic() - last[0] < wait:
             return
+        t0 = time.monotonic()
         payload = {"config": _config_dict(cfg), "results": results, "current": current}
         atomic_save(lambda p: torch.save(payload, p), out / "checkpoint.pt")
         last[0] = time.monotonic()
+        cost[0] = last[0] - t0
 
     for algo in cfg.algos:
         if algo in results["algorithms"]:
