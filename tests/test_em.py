@@ -56,11 +56,11 @@ def grads_at_em_result(policy, loss, td):
 
 
 @pytest.mark.parametrize("noise", ["diagonal", "isotropic"])
-@pytest.mark.parametrize("estep", ["new-mean", "old-mean"])
-def test_pepper_loss_gradient_vanishes_at_em_step(noise, estep):
+@pytest.mark.parametrize("estep,centre", [("new-mean", 0.0), ("old-mean", 0.0), ("new-mean", 0.5), ("new-mean", 1.0)])
+def test_pepper_loss_gradient_vanishes_at_em_step(noise, estep, centre):
     pol = pepper(noise, B=(2,))
     td = rollout_batch(pol)
-    loss = PePPERLoss(pol, elites=7, estep=estep, variance_floor=0.0)
+    loss = PePPERLoss(pol, elites=7, estep=estep, exploration_centre=centre, variance_floor=0.0)
     # before the update the gradient is far from zero: the check below can fail
     pol.zero_grad()
     loss(td)["loss_em"].backward()

@@ -176,9 +176,10 @@ class PePPERLoss(_EMLoss):
     ``estep="new-mean"``) or with the old one as the thesis's pseudo-code has it
     (``estep="old-mean"``), then W (3.20), then D (3.31) or ``sigma^2`` (3.23).
 
-    ``exploration_centre="old-mean"`` (beyond the thesis) measures the exploration for W and
-    D from the mean the rollouts were drawn around, as PoWER and CMA-ES's rank-mu update do:
-    a consistent mean shift then widens the exploration along it instead of shrinking it.
+    ``exploration_centre=c`` (beyond the thesis; 0, the thesis's, by default) measures the
+    exploration for the E-step, W and D from ``(1 - c) M' + c M_old``: with ``c = 1`` from the
+    mean the rollouts were drawn around, as PoWER and CMA-ES's rank-mu update do, so a
+    consistent mean shift widens the exploration along it instead of shrinking it.
     With ``latent_dim="auto"`` on the policy, :meth:`adapt_latent_dim` runs after each update.
 
     ``forward(td)``: ``loss_em`` = minus [the weighted marginal log-likelihood
@@ -207,7 +208,7 @@ class PePPERLoss(_EMLoss):
         policy: PePPERPolicy,
         *,
         estep: str = "new-mean",
-        exploration_centre: str = "new-mean",
+        exploration_centre: float = 0.0,
         prune_share: float = 0.05,
         grow_share: float = 0.8,
         grow_fraction: float = 0.25,
@@ -218,9 +219,9 @@ class PePPERLoss(_EMLoss):
         super().__init__(policy, **kwargs)
         if estep not in ("new-mean", "old-mean"):
             raise ValueError(f"estep must be 'new-mean' or 'old-mean', got {estep!r}")
-        if exploration_centre not in ("new-mean", "old-mean"):
-            raise ValueError(f"exploration_centre must be 'new-mean' or 'old-mean', got {exploration_centre!r}")
-        self.estep, self.exploration_centre = estep, exploration_centre
+        if not 0.0 <= exploration_centre <= 1.0:
+            raise ValueError(f"exploration_centre (the old mean's share) must be in [0, 1], got {exploration_centre}")
+        self.estep, self.exploration_centre = estep, float(exploration_centre)
         if not 0 < prune_share < grow_share < 1:
             raise ValueError(f"need 0 < prune_share ({prune_share}) < grow_share ({grow_share}) < 1")
         self.prune_share, self.grow_share = prune_share, grow_share
@@ -269,20 +270,18 @@ class PePPERLoss(_EMLoss):
         a, phi, Q = batch.a, batch.phi, batch.Q
         M_old, W_old, D_old = pol.M.detach(), pol.W.detach(), pol.D.detach()
         M = F.mean_update(a, phi, Q)  # (3.16)
-        M_e = M if self.estep == "new-mean" else M_old
-        if self.exploration_centre == "old-mean":  # exploration as drawn, around the old mean
-            M_e = M_old
-        r = a - phi @ M_e.transpose(-1, -2)
-        Ez, C = F.pepper_e_step(r, W_old, D_old)  # (3.12, 3.13)
-        if self.exploration_centre == "new-mean":
-            r = a - phi @ M.transpose(-1, -2)
+        c = self.exploration_centre
+        centre = M if c == 0 else (1 - c) * M + c * M_old  # where W and D measure exploration from
+        M_e = (M if self.estep == "new-mean" else M_old) if c == 0 else centre  # the E-step's mean
+        Ez, C = F.pepper_e_step(a - phi @ M_e.transpose(-1, -2), W_old, D_old)  # (3.12, 3.13)
+        r = a - phi @ centre.transpose(-1, -2)
         w, phi_sq = F.feature_weights(Q, phi)
         S_rr, S_rz, S_zz = F.latent_moments(r, Ez, C, w, phi_sq)
         W = F.pepper_w_update(S_rz, S_zz)  # (3.20)
         D = F.pepper_noise_update(
             S_rr, S_rz, S_zz, Q, W, isotropic=pol.noise == "isotropic", floor=self.variance_floor
         )  # (3.31) / (3.23)
-        self._remember(td, (M_e, W_old, D_old))
+        self._remember(td, (M_e, W_old, D_old, centre))
         pol.M.copy_(M)
         pol.W.copy_(W)
         pol.D.copy_(D)
@@ -295,10 +294,11 @@ class PePPERLoss(_EMLoss):
         pol, batch = self.policy, self.prepare(td)
         a, phi, Q = batch.a, batch.phi, batch.Q
         ref = self._reference_for(td)
-        M_e, W_e, D_e = ref if ref is not None else (pol.M.detach(), pol.W.detach(), pol.D.detach())
+        if ref is None:  # the batch is new: its E-step is at the current parameters
+            ref = (pol.M.detach(), pol.W.detach(), pol.D.detach(), pol.M.detach())
+        M_e, W_e, D_e, centre = ref
         Ez, C = F.pepper_e_step(a - phi @ M_e.transpose(-1, -2), W_e, D_e)
         marginal = F.pepper_marginal_log_likelihood(a, phi, Q, pol.M, W_e, D_e)
-        centre = M_e if self.exploration_centre == "old-mean" else pol.M.detach()
         r = a - phi @ centre.transpose(-1, -2)
         bound = F.pepper_expected_log_likelihood(r, phi, Q, Ez, C, pol.W, pol.D)
         out = {"loss_em": -(marginal + bound).sum()}

@@ -38,9 +38,10 @@ ALGORITHMS = (
 COMPARISON = ALGORITHMS[:7]
 
 #: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): REPS
-#: weighting of all rollouts with this KL bound, exploration measured from the old mean,
-#: and this many latent dims (at most ``d``).
+#: weighting of all rollouts with this KL bound, exploration measured from halfway between
+#: the old and the new mean, and this many latent dims (at most ``d``).
 ADAPTIVE_EPSILON = 1.0
+ADAPTIVE_CENTRE = 0.5
 ADAPTIVE_LATENT_DIM = 3
 
 
@@ -210,7 +211,7 @@ def make_search(
         n = ADAPTIVE_LATENT_DIM if latent_dim == "auto" else min(ADAPTIVE_LATENT_DIM, action_dim)
         policy = PePPERPolicy(latent_dim=latent_dim if latent_dim == "auto" else n, generator=generator, **common)
         loss = PePPERLoss(policy, elites=None, weighting="reps", epsilon=ADAPTIVE_EPSILON,
-                          exploration_centre="old-mean", variance_floor=variance_floor, generator=generator)
+                          exploration_centre=ADAPTIVE_CENTRE, variance_floor=variance_floor, generator=generator)
     elif algo.startswith("pepper"):
         noise = "isotropic" if algo == "pepper-isotropic" else "diagonal"
         policy = PePPERPolicy(latent_dim=latent_dim, noise=noise, generator=generator, **common)
