@@ -75,6 +75,12 @@ class _EpisodicPolicy(nn.Module):
             tuple(shape), generator=generator, dtype=self.M.dtype, device=self.M.device
         )
 
+    def _spread(self, x: Tensor, extra: int) -> Tensor:
+        """``x`` of shape ``(*B, ...)`` with ``extra`` singleton dims after the learner dims,
+        to broadcast against rollout/time dims: ``(*B, 1, ..., 1, ...)``."""
+        nb = len(self.batch_shape)
+        return x.reshape(x.shape[:nb] + (1,) * extra + x.shape[nb:])
+
     def _rollout_shape(self, num_rollouts: int | Sequence[int]) -> tuple[int, ...]:
         return (num_rollouts,) if isinstance(num_rollouts, int) else tuple(num_rollouts)
 
@@ -192,11 +198,10 @@ class PePPERPolicy(_EpisodicPolicy):
     def sample_theta(self, num_rollouts, generator=None):
         R = self._rollout_shape(num_rollouts)
         d, p, n = self.action_dim, self.feature_dim, self.latent_dim
-        nb = len(self.batch_shape)
         lead = (*self.batch_shape, *R)
         Z = self._noise((*lead, p, n), generator)  # (*B, *R, p, n)
         E = self._noise((*lead, d, p), generator)  # (*B, *R, d, p)
-        view = lambda x: x.reshape(x.shape[:nb] + (1,) * len(R) + x.shape[nb:])  # noqa: E731
+        view = lambda x: self._spread(x, len(R))  # noqa: E731
         # Theta = M + W Z^T + E, E's row i ~ N(0, D_ii)
         return view(self.M) + view(self.W) @ Z.transpose(-1, -2) + view(self.noise_diag.sqrt()).unsqueeze(-1) * E
 
@@ -205,9 +210,7 @@ class PePPERPolicy(_EpisodicPolicy):
         loc = self.forward(features)  # (*B, *S, d)
         norm = features.norm(dim=-1)  # |phi|: (*B, *S)
         extra = features.dim() - 1 - len(self.batch_shape)
-        nb = len(self.batch_shape)
-        W = self.W.reshape(self.W.shape[:nb] + (1,) * extra + self.W.shape[nb:])
-        D = self.noise_diag.reshape(self.batch_shape + (1,) * extra + (self.action_dim,))
+        W, D = self._spread(self.W, extra), self._spread(self.noise_diag, extra)
         return LowRankMultivariateNormal(
             loc, cov_factor=norm[..., None, None] * W, cov_diag=norm.unsqueeze(-1) ** 2 * D
         )
@@ -265,8 +268,7 @@ class PoWERPolicy(_EpisodicPolicy):
 
     def sample_theta(self, num_rollouts, generator=None):
         R = self._rollout_shape(num_rollouts)
-        nb = len(self.batch_shape)
-        view = lambda x: x.reshape(x.shape[:nb] + (1,) * len(R) + x.shape[nb:])  # noqa: E731
+        view = lambda x: self._spread(x, len(R))  # noqa: E731
         G = self._noise((*self.batch_shape, *R, self.action_dim, self.feature_dim), generator)
         if self.covariance in ("static", "diagonal"):
             E = view(self.var.sqrt()) * G
@@ -285,8 +287,7 @@ class PoWERPolicy(_EpisodicPolicy):
         """
         loc = self.forward(features)
         extra = features.dim() - 1 - len(self.batch_shape)
-        nb = len(self.batch_shape)
-        view = lambda x: x.reshape(x.shape[:nb] + (1,) * extra + x.shape[nb:])  # noqa: E731
+        view = lambda x: self._spread(x, extra)  # noqa: E731
         if self.covariance == "joint":
             sq = (features * features).sum(-1)[..., None, None]
             return MultivariateNormal(loc, covariance_matrix=sq * view(self.S))
