@@ -103,4 +103,76 @@ def test_pepper_adaptive_repeats_exactly_and_learns_faster(tmp_path):
     first = run_task(make_task(), cfg, tmp_path / "a", progress=False)["algorithms"]
     again = run_task(make_task(), cfg, tmp_path / "b", progress=False)["algorithms"]
     assert first["pepper-adaptive"]["return_mean"] == again["pepper-adaptive"]["return_mean"]
-    assert first["pepper-adaptive"]["return_mean"][30] > first["pepper"]["return_mean"][30] + 2.0
+    # feature credit (the arm is kinematic): ~43 of 50 at iteration 30; episode credit gets ~15
+    assert first["pepper-adaptive"]["return_mean"][30] > 35.0
+    assert first["pepper-adaptive"]["return_mean"][30] > first["pepper"]["return_mean"][30] + 15.0
+
+
+def test_masked_reps_weights_equal_reps_on_the_valid_subset():
+    g = torch.Generator().manual_seed(6)
+    R = torch.randn(3, 12, generator=g, dtype=DT) * 5
+    mask = torch.rand(3, 12, generator=g) > 0.4
+    mask[:, 0] = True
+    w = F.reps_weights(R, 0.8, mask=mask)
+    assert (w[~mask] == 0).all()
+    for b in range(3):
+        assert torch.allclose(w[b, mask[b]], F.reps_weights(R[b, mask[b]], 0.8), atol=1e-12)
+    eta = F.reps_temperature(R, 0.8, mask=mask)
+    assert torch.allclose(F.reps_kl(R, eta, mask), torch.full((3,), 0.8, dtype=DT), atol=1e-8)
+    with pytest.raises(ValueError, match="at least one valid sample"):
+        F.reps_weights(R, 0.8, mask=torch.zeros_like(mask))
+
+
+def test_feature_credit_spans_immediate_reward_to_episode_return():
+    g = torch.Generator().manual_seed(7)
+    r = torch.randn(2, 5, 6, generator=g, dtype=DT)
+    one_hot = torch.eye(6, dtype=DT).expand(2, 5, 6, 6) * 3.0  # each step its own feature
+    assert torch.allclose(F.feature_credit(r, one_hot), r, atol=1e-12)
+    same = torch.rand(2, 5, 1, 4, generator=g, dtype=DT).expand(2, 5, 6, 4)  # one feature vector
+    assert torch.allclose(F.feature_credit(r, same), r.sum(-1, keepdim=True).expand_as(r), atol=1e-12)
+    phi = torch.rand(2, 5, 6, 4, generator=g, dtype=DT)
+    u = phi / phi.norm(dim=-1, keepdim=True)
+    loop = torch.stack([(r * (u * u[..., t : t + 1, :]).sum(-1)).sum(-1) for t in range(6)], -1)
+    assert torch.allclose(F.feature_credit(r, phi), loop, atol=1e-12)
+    mask = torch.ones(2, 5, 6, dtype=torch.bool)
+    mask[..., 4:] = False
+    # masked steps give no credit: the valid steps get what a 4-step episode gives them
+    assert torch.allclose(F.feature_credit(r, phi, mask)[..., :4], F.feature_credit(r[..., :4], phi[..., :4, :]), atol=1e-12)
+
+
+def _credit_batch(phi, g):
+    pol = PePPERPolicy(action_dim=3, feature_dim=phi.shape[-1], latent_dim=2, generator=torch.Generator().manual_seed(8), dtype=DT)
+    theta = pol.sample_theta(phi.shape[0], g).detach()
+    td = TensorDict({"features": phi, "action": pol(phi, theta).detach(),
+                     ("next", "reward"): torch.randn(*phi.shape[:2], 1, generator=g, dtype=DT)}, batch_size=phi.shape[:2])
+    return pol, td
+
+
+def test_feature_credit_with_one_shared_feature_vector_is_episode_reps():
+    """If every step has the same features, each step's credit is the episode return: same update."""
+    g = torch.Generator().manual_seed(9)
+    phi = torch.rand(16, 1, 3, generator=g, dtype=DT).expand(16, 7, 3).contiguous()
+    results = []
+    for credit in ("episode", "features"):
+        pol, td = _credit_batch(phi, torch.Generator().manual_seed(10))
+        PePPERLoss(pol, weighting="reps", epsilon=0.6, credit=credit).em_step(td)
+        results.append((pol.M.detach().clone(), pol.W.detach().clone(), pol.D.detach().clone()))
+    for x, y in zip(*results):
+        assert torch.allclose(x, y, atol=1e-10)
+
+
+def test_feature_credit_weights_each_step_by_its_own_reward():
+    """One-hot features: column t of the new mean is the REPS(r_t)-weighted mean of the actions at t."""
+    g = torch.Generator().manual_seed(11)
+    H, T = 20, 4
+    phi = torch.eye(T, dtype=DT).expand(H, T, T).contiguous()
+    pol, td = _credit_batch(phi, g)
+    PePPERLoss(pol, weighting="reps", epsilon=0.5, credit="features").em_step(td)
+    r, a = td["next", "reward"][..., 0], td["action"]
+    for t in range(T):
+        w = F.reps_weights(r[:, t], 0.5)
+        assert torch.allclose(pol.M.detach()[:, t], (w[:, None] * a[:, t]).sum(0) / w.sum(), atol=1e-10)
+    with pytest.raises(ValueError, match="credit='features' is a REPS weighting"):
+        PePPERLoss(pol, credit="features")
+    with pytest.raises(ValueError, match="credit must be"):
+        PePPERLoss(pol, weighting="reps", credit="future")

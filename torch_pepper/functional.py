@@ -49,6 +49,7 @@ __all__ = [
     "reps_kl",
     "reps_temperature",
     "reps_weights",
+    "feature_credit",
 ]
 
 
@@ -168,13 +169,20 @@ def gather_rollouts(x: Tensor, idx: Tensor, batch_dims: int) -> Tensor:
     return rows.reshape(*idx.shape, *x.shape[batch_dims + 1 :])
 
 
-def reps_kl(R: Tensor, eta: Tensor) -> Tensor:
-    """``KL(p || uniform)`` of the REPS weights ``p_h ∝ exp(R_h / eta)`` over the last dim."""
-    logp = torch.log_softmax(R / eta.unsqueeze(-1), dim=-1)
-    return (logp.exp() * (logp + math.log(R.shape[-1]))).sum(-1)
+def reps_kl(R: Tensor, eta: Tensor, mask: Tensor | None = None) -> Tensor:
+    """``KL(p || uniform)`` of the REPS weights ``p_h ∝ exp(R_h / eta)`` over the last dim
+    (over the samples where ``mask`` is True, if given)."""
+    logits = R / eta.unsqueeze(-1)
+    if mask is None:
+        logp = torch.log_softmax(logits, dim=-1)
+        return (logp.exp() * (logp + math.log(R.shape[-1]))).sum(-1)
+    logp = torch.log_softmax(logits.masked_fill(~mask, float("-inf")), dim=-1)
+    count = mask.sum(-1, keepdim=True).to(R.dtype)
+    terms = logp.exp() * (logp + count.log())
+    return torch.where(mask, terms, torch.zeros_like(terms)).sum(-1)
 
 
-def reps_temperature(R: Tensor, epsilon: float, iterations: int = 80) -> Tensor:
+def reps_temperature(R: Tensor, epsilon: float, iterations: int = 80, mask: Tensor | None = None) -> Tensor:
     """Episode-based REPS temperature ``eta`` for returns ``R`` (``(*B, H)``) -> ``(*B,)``.
 
     The new sample distribution ``p_h ∝ exp(R_h / eta)`` with the largest expected return
@@ -184,6 +192,7 @@ def reps_temperature(R: Tensor, epsilon: float, iterations: int = 80) -> Tensor:
     ``log H`` (eta -> 0) to 0 (eta -> inf), so it is solved by bisection on ``log eta``
     (batched; the dual is 1-d and convex, so a bracketing solve is exact and cheap). For
     ``epsilon >= log H`` the greedy limit (the tiniest eta bracketed) is returned.
+    ``mask`` (bool, like ``R``): only these samples take part (each row needs one).
 
     >>> R = torch.tensor([0.0, 1.0, 2.0, 3.0])
     >>> eta = reps_temperature(R, 0.5)
@@ -192,21 +201,55 @@ def reps_temperature(R: Tensor, epsilon: float, iterations: int = 80) -> Tensor:
     """
     if not epsilon > 0:
         raise ValueError(f"the REPS KL bound epsilon must be > 0, got {epsilon}")
-    if not torch.isfinite(R).all():
+    valid = torch.ones_like(R, dtype=torch.bool) if mask is None else mask
+    if not torch.isfinite(torch.where(valid, R, torch.zeros_like(R))).all():
         raise ValueError("returns contain NaN or infinite values: the rollout data is broken")
-    spread = (R.amax(-1) - R.amin(-1)).clamp_min(torch.finfo(R.dtype).eps)  # (*B,)
+    if not valid.any(-1).all():
+        raise ValueError("REPS needs at least one valid sample in every row of the mask")
+    hi_R = torch.where(valid, R, torch.full_like(R, float("-inf"))).amax(-1)
+    lo_R = torch.where(valid, R, torch.full_like(R, float("inf"))).amin(-1)
+    spread = (hi_R - lo_R).clamp_min(torch.finfo(R.dtype).eps)  # (*B,)
     lo, hi = torch.log(spread * 1e-6), torch.log(spread * 1e6)
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
-        too_greedy = reps_kl(R, mid.exp()) > epsilon  # KL too large: eta must grow
+        too_greedy = reps_kl(R, mid.exp(), mask) > epsilon  # KL too large: eta must grow
         lo, hi = torch.where(too_greedy, mid, lo), torch.where(too_greedy, hi, mid)
     return torch.exp(0.5 * (lo + hi))
 
 
-def reps_weights(R: Tensor, epsilon: float) -> Tensor:
-    """REPS sample weights ``exp((R - max R) / eta)`` (``(*B, H)``, max 1), see :func:`reps_temperature`."""
-    eta = reps_temperature(R, epsilon)
-    return torch.exp((R - R.amax(-1, keepdim=True)) / eta.unsqueeze(-1))
+def reps_weights(R: Tensor, epsilon: float, mask: Tensor | None = None) -> Tensor:
+    """REPS sample weights ``exp((R - max R) / eta)`` (``(*B, H)``, max 1; 0 where ``mask``
+    is False), see :func:`reps_temperature`."""
+    eta = reps_temperature(R, epsilon, mask=mask)
+    if mask is None:
+        return torch.exp((R - R.amax(-1, keepdim=True)) / eta.unsqueeze(-1))
+    top = torch.where(mask, R, torch.full_like(R, float("-inf"))).amax(-1, keepdim=True)
+    w = torch.exp((torch.where(mask, R, top) - top) / eta.unsqueeze(-1))
+    return torch.where(mask, w, torch.zeros_like(w))
+
+
+def feature_credit(r: Tensor, phi: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Each step's credit ``C_t = sum_s cos(phi_s, phi_t) r_s`` of a rollout (beyond the thesis).
+
+    For tasks whose reward at step ``s`` depends on the action at ``s`` alone (no dynamics
+    carry an action's effect forward, as for the kinematic arm), the parameters that drive
+    step ``t`` -- the weights of the features active at ``t`` -- are judged by the rewards of
+    the steps they also drive, in proportion to how much the features of the two steps
+    overlap. It needs no time scale: the features give it. (For tasks with dynamics the
+    return of the whole episode is the credit; see ``credit`` of the EM losses.)
+
+    Args:
+        r: ``(*B, H, T)`` rewards; phi: ``(*B, H, T, p)`` features; mask: ``(*B, H, T)``
+            valid steps (others neither give nor get credit).
+
+    Returns:
+        ``(*B, H, T)``.
+    """
+    norm = phi.norm(dim=-1, keepdim=True)
+    u = phi / torch.where(norm > 0, norm, torch.ones_like(norm))
+    if mask is not None:
+        r = torch.where(mask, r, torch.zeros_like(r))
+    return (u @ u.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1)  # the kernel is symmetric
 
 
 def effective_sample_size(weights: Tensor) -> Tensor:

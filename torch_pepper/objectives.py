@@ -52,6 +52,14 @@ class _EMLoss(LossModule):
             weighted by ``exp(R_h / eta)``, ``eta`` from the dual of ``KL <= epsilon``,
             :func:`torch_pepper.functional.reps_temperature`; rewards may be signed).
         epsilon: the REPS KL bound (only with ``weighting="reps"``).
+        credit: what REPS weighs (only with ``weighting="reps"``): ``"episode"`` (default):
+            every step of rollout ``h`` carries the weight of its return ``R_h``;
+            ``"features"`` (beyond the thesis, for tasks without dynamics, where the reward
+            at a step depends on that step's action alone): each step ``t`` is its own REPS
+            problem over the rollouts, with credit ``sum_s cos(phi_s, phi_t) r_s``
+            (:func:`~torch_pepper.functional.feature_credit`), its weights normalised to sum
+            1 at every step; a rollout's weight ``R_h`` (for diagnostics and PoWER's
+            covariances) is then the sum of its steps' weights.
     """
 
     @dataclass
@@ -77,6 +85,7 @@ class _EMLoss(LossModule):
         variance_floor: float = 1e-6,
         weighting: str = "topk",
         epsilon: float = 1.0,
+        credit: str = "episode",
     ) -> None:
         super().__init__()
         if weighting not in ("topk", "reps"):
@@ -85,7 +94,11 @@ class _EMLoss(LossModule):
             raise ValueError("REPS chooses its own temperature: pass temperature=None with weighting='reps'")
         if not epsilon > 0:
             raise ValueError(f"the REPS KL bound epsilon must be > 0, got {epsilon}")
-        self.weighting, self.epsilon = weighting, float(epsilon)
+        if credit not in ("episode", "features"):
+            raise ValueError(f"credit must be 'episode' or 'features', got {credit!r}")
+        if credit != "episode" and weighting != "reps":
+            raise ValueError("credit='features' is a REPS weighting: pass weighting='reps' with it")
+        self.weighting, self.epsilon, self.credit = weighting, float(epsilon), credit
         self.policy = policy
         self.elites = elites
         self.temperature = temperature
@@ -139,7 +152,14 @@ class _EMLoss(LossModule):
         idx = F.select_elites(returns, k)  # (*B, k)
         pick = lambda x: F.gather_rollouts(x, idx, nb)  # noqa: E731
         flat = lambda x: x.reshape(*x.shape[:nb], k * T, *x.shape[nb + 2 :])  # noqa: E731
-        if self.weighting == "reps":  # every step of rollout h carries the episode's REPS weight
+        if self.weighting == "reps" and self.credit == "features":  # one REPS problem per step
+            valid = pick(mask).transpose(-1, -2)  # (*B, T, k)
+            some = valid.any(-1, keepdim=True)  # steps no kept rollout reached get no weight
+            C = pick(F.feature_credit(r, phi, mask)).transpose(-1, -2)
+            Q = F.reps_weights(C, self.epsilon, mask=valid | ~some) * some
+            Q = (Q / Q.sum(-1, keepdim=True).clamp_min(torch.finfo(Q.dtype).tiny)).transpose(-1, -2)
+            R = Q.sum(-1)  # (*B, k)
+        elif self.weighting == "reps":  # every step of rollout h carries the episode's REPS weight
             R = F.reps_weights(pick(returns), self.epsilon)  # (*B, k)
             Q = R.unsqueeze(-1) * pick(mask).to(R.dtype)  # (*B, k, T)
         else:

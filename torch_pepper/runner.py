@@ -35,6 +35,9 @@ class Task:
             are already >= 0.
         on_iteration: optional ``(algo, iteration, search, td) -> None`` hook (figures).
         dtype: of the search's tensors.
+        credit: ``pepper-adaptive``'s REPS credit, ``"episode"`` or ``"features"`` (only for
+            tasks where a step's reward depends on that step's action alone), see
+            :func:`~torch_pepper.search.make_search`.
     """
 
     name: str
@@ -46,6 +49,7 @@ class Task:
     temperature: float | None = None
     on_iteration: Callable | None = None
     dtype: torch.dtype = torch.float32
+    credit: str = "episode"
 
 
 @dataclass
@@ -165,6 +169,7 @@ def run_algorithm(
         temperature=task.temperature,
         variance_floor=cfg.variance_floor,
         estep=cfg.estep,
+        credit=task.credit,
         mean0=mean0,
         seed=cfg.seed,
         dtype=task.dtype,

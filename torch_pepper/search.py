@@ -38,8 +38,9 @@ ALGORITHMS = (
 COMPARISON = ALGORITHMS[:7]
 
 #: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): REPS
-#: weighting of all rollouts with this KL bound, exploration measured from halfway between
-#: the old and the new mean, and this many latent dims (at most ``d``).
+#: weighting of all rollouts with this KL bound (credited as the task says, see
+#: ``make_search``'s ``credit``), exploration measured from halfway between the old and the
+#: new mean, and this many latent dims (at most ``d``).
 ADAPTIVE_EPSILON = 1.0
 ADAPTIVE_CENTRE = 0.5
 ADAPTIVE_LATENT_DIM = 3
@@ -181,6 +182,7 @@ def make_search(
     temperature: float | None = None,
     variance_floor: float = 1e-6,
     estep: str = "new-mean",
+    credit: str = "episode",
     mean0: Tensor | None = None,
     seed: int = 0,
     dtype: torch.dtype = torch.float32,
@@ -191,7 +193,10 @@ def make_search(
 
     ``latent_dim``: PePPER's ``n`` or ``"auto"``. ``pepper-adaptive`` ignores ``elites``,
     ``temperature`` and a numeric ``latent_dim`` (it uses :data:`ADAPTIVE_LATENT_DIM`) and takes
-    ``"auto"`` to adapt its dimension.
+    ``"auto"`` to adapt its dimension. ``credit``: how ``pepper-adaptive``'s REPS credits the
+    steps of a rollout (:class:`~torch_pepper.objectives.PePPERLoss`): ``"episode"`` for tasks
+    with dynamics, ``"features"`` for tasks whose step reward depends on that step's action
+    alone (the arm). The thesis's algorithms always use the reward-to-go.
 
     ``mean0``: optional ``(*B, d, p)`` initial mean (default zero).
     """
@@ -210,7 +215,7 @@ def make_search(
     if algo == "pepper-adaptive":
         n = ADAPTIVE_LATENT_DIM if latent_dim == "auto" else min(ADAPTIVE_LATENT_DIM, action_dim)
         policy = PePPERPolicy(latent_dim=latent_dim if latent_dim == "auto" else n, generator=generator, **common)
-        loss = PePPERLoss(policy, elites=None, weighting="reps", epsilon=ADAPTIVE_EPSILON,
+        loss = PePPERLoss(policy, elites=None, weighting="reps", epsilon=ADAPTIVE_EPSILON, credit=credit,
                           exploration_centre=ADAPTIVE_CENTRE, variance_floor=variance_floor, generator=generator)
     elif algo.startswith("pepper"):
         noise = "isotropic" if algo == "pepper-isotropic" else "diagonal"

@@ -43,8 +43,10 @@ class FinalMeans:
 
 def make_task(*, device="cpu", num_joints: int = 26, on_iteration=None) -> Task:
     env = ArmTrackingEnv(num_joints=num_joints, horizon=50, num_features=19, device=device)
+    # The arm is kinematic: the reward at a step depends on that step's joint angles alone,
+    # so pepper-adaptive credits each step by the rewards of the steps its features drive.
     return Task(name="arm", env=env, action_dim=num_joints, feature_dim=19, metrics=metrics,
-                on_iteration=on_iteration)
+                on_iteration=on_iteration, credit="features")
 
 
 def plot_arm(env: ArmTrackingEnv, theta: torch.Tensor, path: Path, title: str) -> None:
