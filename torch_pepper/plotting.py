@@ -15,6 +15,7 @@ COLORS = {
     "power-full": "#2ca02c",
     "power-joint": "#9467bd",
     "cmaes": "#ff7f0e",
+    "pepper-adaptive": "#111111",
 }
 
 

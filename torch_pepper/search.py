@@ -37,13 +37,12 @@ ALGORITHMS = (
 #: The seven algorithms of the thesis's comparison (DESIGN), run by ``torch-pepper arm``.
 COMPARISON = ALGORITHMS[:7]
 
-#: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): REPS
-#: weighting of all rollouts with this KL bound (credited as the task says, see
-#: ``make_search``'s ``credit``), exploration measured from halfway between the old and the
-#: new mean, and this many latent dims (at most ``d``).
+#: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): the run's
+#: PePPER (its ``latent_dim``, diagonal noise) with REPS weighting of all rollouts under this
+#: KL bound (credited as the task says, see ``make_search``'s ``credit``) and the exploration
+#: measured from halfway between the old and the new mean.
 ADAPTIVE_EPSILON = 1.0
 ADAPTIVE_CENTRE = 0.5
-ADAPTIVE_LATENT_DIM = 3
 
 
 def episode_returns(td: TensorDictBase, reward_key=("next", "reward")) -> Tensor:
@@ -191,9 +190,8 @@ def make_search(
     """Build one of :data:`ALGORITHMS` with the shared settings (the baselines are never
     weakened: they get the same rollouts, elites and initial exploration).
 
-    ``latent_dim``: PePPER's ``n`` or ``"auto"``. ``pepper-adaptive`` ignores ``elites``,
-    ``temperature`` and a numeric ``latent_dim`` (it uses :data:`ADAPTIVE_LATENT_DIM`) and takes
-    ``"auto"`` to adapt its dimension. ``credit``: how ``pepper-adaptive``'s REPS credits the
+    ``latent_dim``: PePPER's ``n`` or ``"auto"``. ``pepper-adaptive`` ignores ``elites`` and
+    ``temperature`` (REPS chooses its weights; :data:`ADAPTIVE_EPSILON`). ``credit``: how ``pepper-adaptive``'s REPS credits the
     steps of a rollout (:class:`~torch_pepper.objectives.PePPERLoss`): ``"episode"`` for tasks
     with dynamics, ``"features"`` for tasks whose step reward depends on that step's action
     alone (the arm). The thesis's algorithms always use the reward-to-go.
@@ -212,15 +210,14 @@ def make_search(
     if algo == "cmaes":
         return CMAESSearch(mean0, init_variance=init_variance, rollouts=rollouts, elites=elites, seed=seed)
     loss_kw = dict(elites=elites, temperature=temperature, variance_floor=variance_floor)
-    if algo == "pepper-adaptive":
-        n = ADAPTIVE_LATENT_DIM if latent_dim == "auto" else min(ADAPTIVE_LATENT_DIM, action_dim)
-        policy = PePPERPolicy(latent_dim=latent_dim if latent_dim == "auto" else n, generator=generator, **common)
-        loss = PePPERLoss(policy, elites=None, weighting="reps", epsilon=ADAPTIVE_EPSILON, credit=credit,
-                          exploration_centre=ADAPTIVE_CENTRE, variance_floor=variance_floor, generator=generator)
-    elif algo.startswith("pepper"):
+    if algo.startswith("pepper"):
         noise = "isotropic" if algo == "pepper-isotropic" else "diagonal"
         policy = PePPERPolicy(latent_dim=latent_dim, noise=noise, generator=generator, **common)
-        loss = PePPERLoss(policy, estep=estep, generator=generator, **loss_kw)
+        if algo == "pepper-adaptive":
+            loss = PePPERLoss(policy, elites=None, weighting="reps", epsilon=ADAPTIVE_EPSILON, credit=credit,
+                              exploration_centre=ADAPTIVE_CENTRE, variance_floor=variance_floor, generator=generator)
+        else:
+            loss = PePPERLoss(policy, estep=estep, generator=generator, **loss_kw)
     else:
         policy = PoWERPolicy(covariance=algo.split("-", 1)[1], **common)
         loss = PoWERLoss(policy, **loss_kw)
