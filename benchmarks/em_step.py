@@ -4,7 +4,9 @@ Reports, in one process on one thread:
 - batched ``em_step`` (the 30 learners as one tensor program) vs the same update learner by
   learner in a Python loop (the plain baseline);
 - the update's arithmetic (flops counted from the shapes) against this machine's measured
-  matmul throughput: how far the update is from the arithmetic limit.
+  matmul throughput: how far the update is from the arithmetic limit;
+- ``pepper-adaptive``'s update (REPS with feature credit over all 50 rollouts: one REPS
+  temperature per learner and step, found by bisection) against the top-k one.
 
     python benchmarks/em_step.py [--threads 1] [--device cpu]
 """
@@ -18,6 +20,7 @@ import torch
 from tensordict import TensorDict
 
 from torch_pepper import PePPERLoss, PePPERPolicy
+from torch_pepper.functional import feature_credit, reps_weights
 
 B, H, K, T, D, P, N = 30, 50, 25, 50, 26, 19, 11
 
@@ -34,9 +37,9 @@ def timeit(fn, repeat: int, sync) -> float:
     return best
 
 
-def em_flops(b: int = B) -> float:
+def em_flops(b: int = B, k: int = K) -> float:
     """Multiply-adds x 2 of one update on the k selected rollouts (N_s = k T samples)."""
-    ns = K * T
+    ns = k * T
     per = (
         2 * ns * D * P  # sum w a phi^T
         + 2 * ns * P * P  # sum w phi phi^T
@@ -89,7 +92,14 @@ def main() -> None:
             one.load_state_dict(st)
             loss.em_step(tdb)
 
+    def adaptive():
+        pol.load_state_dict(state)
+        PePPERLoss(pol, weighting="reps", credit="features", exploration_centre=0.5).em_step(td)
+
+    credit = feature_credit(td["next", "reward"][..., 0], phi).transpose(-1, -2)  # (B, T, H)
     t_batch = timeit(batched, args.repeat, sync)
+    t_adaptive = timeit(adaptive, args.repeat, sync)
+    t_reps = timeit(lambda: reps_weights(credit, 1.0), args.repeat, sync)
     t_loop = timeit(loop, max(2, args.repeat // 3), sync)
 
     # the arithmetic limit: this machine's matmul throughput, same dtype and threads
@@ -103,6 +113,9 @@ def main() -> None:
     print(f"matmul throughput      {peak / 1e9:8.1f} GFLOP/s (1024^2 float32)")
     print(f"update arithmetic      {flops / 1e6:8.1f} MFLOP -> limit {flops / peak * 1e3:.2f} ms; "
           f"batched is {t_batch / (flops / peak):.1f}x the limit")
+    print(f"pepper-adaptive step   {t_adaptive * 1e3:8.2f} ms   ({t_adaptive / t_batch:.1f}x the top-k step; "
+          f"{em_flops(k=H) / peak * 1e3:.2f} ms limit for its {H} rollouts); of it the {B} x {T} "
+          f"REPS temperatures {t_reps * 1e3:.2f} ms")
 
 
 if __name__ == "__main__":

@@ -249,7 +249,8 @@ def feature_credit(r: Tensor, phi: Tensor, mask: Tensor | None = None) -> Tensor
     u = phi / torch.where(norm > 0, norm, torch.ones_like(norm))
     if mask is not None:
         r = torch.where(mask, r, torch.zeros_like(r))
-    return (u @ u.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1)  # the kernel is symmetric
+    # u (u^T r): O(T p) per rollout, never the T x T kernel
+    return (u @ (u.transpose(-1, -2) @ r.unsqueeze(-1))).squeeze(-1)
 
 
 def effective_sample_size(weights: Tensor) -> Tensor:

@@ -156,7 +156,8 @@ class _EMLoss(LossModule):
             valid = pick(mask).transpose(-1, -2)  # (*B, T, k)
             some = valid.any(-1, keepdim=True)  # steps no kept rollout reached get no weight
             C = pick(F.feature_credit(r, phi, mask)).transpose(-1, -2)
-            Q = F.reps_weights(C, self.epsilon, mask=valid | ~some) * some
+            full = bool(valid.all())  # the unmasked REPS is cheaper
+            Q = F.reps_weights(C, self.epsilon, mask=None if full else valid | ~some) * some
             Q = (Q / Q.sum(-1, keepdim=True).clamp_min(torch.finfo(Q.dtype).tiny)).transpose(-1, -2)
             R = Q.sum(-1)  # (*B, k)
         elif self.weighting == "reps":  # every step of rollout h carries the episode's REPS weight
