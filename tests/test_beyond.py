@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torch_pepper import PePPERLoss, PePPERPolicy
+from torch_pepper import PePPERLoss, PePPERPolicy, PoWERLoss, PoWERPolicy
 from torch_pepper import functional as F
 from torch_pepper.runner import RunConfig, run_task
 from torch_pepper.tasks.arm import make_task
@@ -158,6 +158,14 @@ def test_feature_credit_with_one_shared_feature_vector_is_episode_reps():
         PePPERLoss(pol, weighting="reps", epsilon=0.6, credit=credit).em_step(td)
         results.append((pol.M.detach().clone(), pol.W.detach().clone(), pol.D.detach().clone()))
     for x, y in zip(*results):
+        assert torch.allclose(x, y, atol=1e-10)
+    covs = []
+    for credit in ("episode", "features"):  # PoWER takes the same credit
+        _, td = _credit_batch(phi, torch.Generator().manual_seed(10))
+        pol = PoWERPolicy(action_dim=3, feature_dim=3, covariance="joint", dtype=DT)
+        PoWERLoss(pol, weighting="reps", epsilon=0.6, credit=credit).em_step(td)
+        covs.append((pol.M.detach().clone(), pol.S.detach().clone()))
+    for x, y in zip(*covs):
         assert torch.allclose(x, y, atol=1e-10)
 
 
