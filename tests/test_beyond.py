@@ -103,6 +103,7 @@ def test_pepper_adaptive_repeats_exactly_and_learns_faster(tmp_path):
     first = run_task(make_task(), cfg, tmp_path / "a", progress=False)["algorithms"]
     again = run_task(make_task(), cfg, tmp_path / "b", progress=False)["algorithms"]
     assert first["pepper-adaptive"]["return_mean"] == again["pepper-adaptive"]["return_mean"]
+    assert first["pepper-adaptive"]["credit"] == "features" and "credit" not in first["pepper"]
     # feature credit (the arm is kinematic): ~43 of 50 at iteration 30; episode credit gets ~15
     assert first["pepper-adaptive"]["return_mean"][30] > 35.0
     assert first["pepper-adaptive"]["return_mean"][30] > first["pepper"]["return_mean"][30] + 15.0

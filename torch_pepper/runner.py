@@ -231,6 +231,8 @@ def run_algorithm(
     entry["seconds"] = time.perf_counter() - start
     if latent:
         entry["latent_dim"] = latent
+    if algo == "pepper-adaptive":
+        entry["credit"] = task.credit  # its REPS credit is the task's, not in the config
     return entry
 
 
