@@ -213,7 +213,10 @@ def reps_temperature(R: Tensor, epsilon: float, iterations: int = 80, mask: Tens
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
         too_greedy = reps_kl(R, mid.exp(), mask) > epsilon  # KL too large: eta must grow
-        lo, hi = torch.where(too_greedy, mid, lo), torch.where(too_greedy, hi, mid)
+        new_lo, new_hi = torch.where(too_greedy, mid, lo), torch.where(too_greedy, hi, mid)
+        if torch.equal(new_lo, lo) and torch.equal(new_hi, hi):
+            break  # the bracket is down to adjacent floats: later steps would change nothing
+        lo, hi = new_lo, new_hi
     return torch.exp(0.5 * (lo + hi))
 
 
