@@ -81,19 +81,14 @@ def _publish(tmp: str, path: Path) -> None:
 
 def atomic_write_json(path: Path, obj: Any) -> None:
     """Write JSON so that an interrupted run leaves the previous complete file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as f:
             json.dump(obj, f, indent=1)
             f.flush()
             os.fsync(f.fileno())
-        _publish(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+
+    atomic_save(write, path)
 
 
 def atomic_save(fig_or_fn: Callable[[str], None], path: Path) -> None:
@@ -272,13 +267,14 @@ def run_task(
     under ``"partial": true``, with the error under ``"error"``, before the error propagates.
     """
     out = Path(out)
+    run_config = _config_dict(cfg)
     state = load_checkpoint(out) if resume else None
-    if state is not None and state["config"] != _config_dict(cfg):
+    if state is not None and state["config"] != run_config:
         raise ValueError(
             f"the checkpoint in {out} was made with another configuration:\n{state['config']}\n"
-            f"vs now\n{_config_dict(cfg)}\nresume with the same options (or a new --out)"
+            f"vs now\n{run_config}\nresume with the same options (or a new --out)"
         )
-    config = _config_dict(cfg)
+    config = dict(run_config)  # results.json's: the task's extras next to the shared settings
     config.update(config.pop("extra"))
     results: dict[str, Any] = state["results"] if state is not None else {
         "task": task.name, "config": config, "algorithms": {}
@@ -293,7 +289,7 @@ def run_task(
         if not force and time.monotonic() - last[0] < wait:
             return
         t0 = time.monotonic()
-        payload = {"config": _config_dict(cfg), "results": results, "current": current}
+        payload = {"config": run_config, "results": results, "current": current}
         atomic_save(lambda p: torch.save(payload, p), out / "checkpoint.pt")
         last[0] = time.monotonic()
         cost[0] = last[0] - t0
