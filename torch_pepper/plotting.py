@@ -19,13 +19,20 @@ COLORS = {
 }
 
 
-def _plt():
+def pyplot():
+    """``matplotlib.pyplot`` on the non-interactive Agg backend (figures go to files)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_figure(fig, path: Path, dpi: int = 120) -> None:
+    """Write ``fig`` as a PNG atomically (an interrupted run keeps the last good file), close it."""
+    atomic_save(lambda p: fig.savefig(p, dpi=dpi, format="png"), path)
+    pyplot().close(fig)
 
 
 def _band(ax, entry: dict, name: str, metric: str = "return") -> None:
@@ -40,7 +47,7 @@ def _band(ax, entry: dict, name: str, metric: str = "return") -> None:
 
 def plot_curves(results: dict, path: Path, *, metric: str = "return", ylabel: str | None = None) -> None:
     """Fig. 4.3: every algorithm's mean (line) +- std over trials (band), per iteration."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 4.6))
     for name, entry in results["algorithms"].items():
         _band(ax, entry, name, metric)
@@ -51,13 +58,12 @@ def plot_curves(results: dict, path: Path, *, metric: str = "return", ylabel: st
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
-    atomic_save(lambda p: fig.savefig(p, dpi=120, format="png"), path)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_pairs(results: dict, path: Path, *, lead: str = "pepper", metric: str = "return") -> None:
     """Fig. 4.4: ``lead`` against each other algorithm, one panel each."""
-    plt = _plt()
+    plt = pyplot()
     algos = results["algorithms"]
     others = [a for a in algos if a != lead]
     if lead not in algos or not others:
@@ -76,8 +82,7 @@ def plot_pairs(results: dict, path: Path, *, lead: str = "pepper", metric: str =
         ax.legend(loc="lower right", fontsize=7)
         ax.set_xlabel("iteration")
     fig.tight_layout()
-    atomic_save(lambda p: fig.savefig(p, dpi=110, format="png"), path)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def plot_latent_dims(results: dict, path: Path) -> bool:
@@ -87,7 +92,7 @@ def plot_latent_dims(results: dict, path: Path) -> bool:
                 if len(set(e.get("latent_dim", []))) > 1}
     if not changing:
         return False
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 3.4))
     for name, dims in changing.items():
         ax.plot(range(len(dims)), dims, color=COLORS.get(name), lw=1.8, label=name)
@@ -96,8 +101,7 @@ def plot_latent_dims(results: dict, path: Path) -> bool:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    atomic_save(lambda p: fig.savefig(p, dpi=120, format="png"), path)
-    plt.close(fig)
+    save_figure(fig, path)
     return True
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 from ..envs.arm import ArmTrackingEnv, draw_arm, ellipse_target
-from ..plotting import plot_curves, plot_latent_dims, plot_pairs, results_table
+from ..plotting import plot_curves, plot_latent_dims, plot_pairs, pyplot, results_table, save_figure
 from ..runner import Task, atomic_save, run_task
 
 __all__ = ["make_task", "run", "plot_arm"]
@@ -51,20 +51,14 @@ def make_task(*, device="cpu", num_joints: int = 26, on_iteration=None) -> Task:
 
 def plot_arm(env: ArmTrackingEnv, theta: torch.Tensor, path: Path, title: str) -> None:
     """Fig. 4.1: the arm's configurations over the movement and the target ellipse."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     td = env.episode(theta.unsqueeze(0))[0]  # [T]
     q = td["action"]  # (T, N)
-    fig, ax = plt.subplots(figsize=(10, 4.4))
+    fig, ax = pyplot().subplots(figsize=(10, 4.4))
     draw_arm(ax, q.cpu(), ellipse_target(env.num_joints, env.horizon).cpu(), every=5)
     err = td["next", "distance"].mean().item()
     ax.set_title(f"{title}\nmean end-effector error {err:.3f}")
     fig.tight_layout()
-    atomic_save(lambda p: fig.savefig(p, dpi=120, format="png"), path)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def make_logger(kind: str, out: Path):

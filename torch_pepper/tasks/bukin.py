@@ -122,13 +122,9 @@ def make_task(recorder: Fig410Recorder | None = None, device="cpu") -> Task:
 def plot_fig410(frames: dict[int, dict], path, title: str = "PePPER on the sixth Bukin function") -> None:
     """Fig. 4.10: per panel, f's contour, the mean (red star), W's column x10 (black line),
     the selected samples (white crosses) and the optimum (red dot)."""
-    import matplotlib
+    from ..plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..runner import atomic_save
-
+    plt = pyplot()
     xs, ys = torch.linspace(-15, -5, 300), torch.linspace(-3, 3, 200)
     X, Y = torch.meshgrid(xs, ys, indexing="xy")
     Fv = bukin6(torch.stack([X, Y], -1))
@@ -156,8 +152,7 @@ def plot_fig410(frames: dict[int, dict], path, title: str = "PePPER on the sixth
     axes.flat[0].legend(loc="lower left", fontsize=7, framealpha=0.8)
     fig.suptitle(title)
     fig.tight_layout()
-    atomic_save(lambda p: fig.savefig(p, dpi=110, format="png"), path)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def run(cfg, out, *, progress: bool = True, resume: bool = False) -> dict:
