@@ -18,6 +18,8 @@ from torch import Tensor, nn
 from torch.distributions import Distribution, Independent, LowRankMultivariateNormal, MultivariateNormal, Normal
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from .functional import latent_column_variances
+
 __all__ = ["PePPERPolicy", "PoWERPolicy", "EpisodicActor", "THETA_KEY", "DEFAULT_INIT_VARIANCE"]
 
 #: The thesis's arm exploration, ``I * 15`` read as 15 deg^2 per parameter, in rad^2.
@@ -177,13 +179,13 @@ class PePPERPolicy(_EpisodicPolicy):
         self.W = nn.Parameter(W0)
         nd = action_dim if noise == "diagonal" else 1
         self.D = nn.Parameter(torch.full((*self.batch_shape, nd), s0 / 2, **self._factory))
-        # iterations until an auto-dim learner may prune again (set when a column is grown)
+        # iterations until an auto-dim learner may prune or grow again (set after either move)
         self.register_buffer("cooldown", torch.zeros(self.batch_shape, dtype=torch.long, device=device))
 
     @property
     def active_latent_dims(self) -> Tensor:
         """Number of non-zero columns of ``W`` per learner, ``(*B,)``."""
-        return ((self.W.detach() ** 2).sum(-2) > 0).sum(-1)
+        return (latent_column_variances(self.W.detach()) > 0).sum(-1)
 
     @property
     def noise_diag(self) -> Tensor:
