@@ -11,7 +11,8 @@ import time
 import pytest
 import torch
 
-from torch_pepper.runner import RunConfig, atomic_write_json, load_checkpoint, run_task
+from torch_pepper.runner import RunConfig, run_task
+from torch_pepper.storage import atomic_write_json, load_checkpoint
 from torch_pepper.tasks.arm import make_task
 
 torch.set_num_threads(1)

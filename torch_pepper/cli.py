@@ -95,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     if not 1 <= args.elites <= args.rollouts:
         print(f"torch-pepper: --elites {args.elites} must be between 1 and --rollouts {args.rollouts}", file=sys.stderr)
         return 2
-    from .runner import RunConfig, load_checkpoint
+    from .runner import RunConfig
+    from .storage import load_checkpoint
 
     if args.resume is not None:  # the checkpoint's own configuration, so the run is the same
         out = args.resume

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -16,8 +13,9 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from .search import episode_returns, make_search
+from .storage import atomic_save, atomic_write_json, load_checkpoint
 
-__all__ = ["Task", "RunConfig", "run_algorithm", "run_task", "load_checkpoint", "atomic_write_json", "atomic_save"]
+__all__ = ["Task", "RunConfig", "run_algorithm", "run_task"]
 
 
 @dataclass
@@ -69,41 +67,6 @@ class RunConfig:
     estep: str = "new-mean"
     checkpoint_every: float = 2.0  # seconds between checkpoints; 0 = after every iteration
     extra: dict = field(default_factory=dict)
-
-
-def _publish(tmp: str, path: Path) -> None:
-    """Give the temp file the mode a plain ``open`` would (mkstemp makes it 0600), move it."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-    os.replace(tmp, path)
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    """Write JSON so that an interrupted run leaves the previous complete file."""
-
-    def write(tmp: str) -> None:
-        with open(tmp, "w") as f:
-            json.dump(obj, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-
-    atomic_save(write, path)
-
-
-def atomic_save(fig_or_fn: Callable[[str], None], path: Path) -> None:
-    """Call ``fig_or_fn(tmp_path)`` (e.g. ``fig.savefig``) and move the file into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=path.suffix)
-    os.close(fd)
-    try:
-        fig_or_fn(tmp)
-        _publish(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _stats(x: Tensor) -> tuple[float, float]:
@@ -235,14 +198,6 @@ def _config_dict(cfg: RunConfig) -> dict:
     d = asdict(cfg)
     d["algos"] = list(d["algos"])
     return d
-
-
-def load_checkpoint(out: Path) -> dict:
-    """The checkpoint of the run in ``out`` (``checkpoint.pt``), for ``--resume``."""
-    path = Path(out) / "checkpoint.pt"
-    if not path.exists():
-        raise FileNotFoundError(f"no checkpoint to resume in {out} (expected {path})")
-    return torch.load(path, weights_only=False)
 
 
 def run_task(

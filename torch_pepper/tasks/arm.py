@@ -14,7 +14,8 @@ import torch
 
 from ..envs.arm import ArmTrackingEnv, draw_arm, ellipse_target
 from ..plotting import plot_curves, plot_latent_dims, plot_pairs, pyplot, results_table, save_figure
-from ..runner import Task, atomic_save, run_task
+from ..runner import Task, run_task
+from ..storage import atomic_save
 
 __all__ = ["make_task", "run", "plot_arm"]
 

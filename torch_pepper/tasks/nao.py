@@ -34,7 +34,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ..envs.nao import JOINT_NAMES, LIFT_HEIGHT, NUM_FEATURES, NaoOneLegEnv, NaoRolloutPool, save_pose_grid
-from ..runner import Task, atomic_save, atomic_write_json, run_task
+from ..runner import Task, run_task
+from ..storage import atomic_save, atomic_write_json
 
 __all__ = [
     "LATENT_DIM",
