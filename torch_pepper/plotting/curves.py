@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .storage import atomic_save
+from ..storage import atomic_save
 
 #: one colour per algorithm, the same in every figure
 COLORS = {
