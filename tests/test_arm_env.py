@@ -1,8 +1,11 @@
-"""The planar arm: URDF, kinematics (pytorch-kinematics vs closed form vs by hand), the env."""
+"""The planar arm: URDF, kinematics (pytorch-kinematics vs closed form vs by hand), the env,
+its figures."""
 
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -13,13 +16,13 @@ from torch_pepper.envs.arm import (
     ArmTrackingEnv,
     arm_chain,
     chain_forward_kinematics,
-    draw_arm,
     ellipse_target,
     planar_arm_urdf,
     planar_forward_kinematics,
     planar_joint_positions,
 )
 from torch_pepper.features import GaussianTimeFeatures
+from torch_pepper.plotting import draw_arm, plot_arm
 
 torch.set_num_threads(1)
 
@@ -280,3 +283,24 @@ def test_draw_arm():
     assert torch.allclose(torch.as_tensor(lines[-2].get_xydata()), target.double())
     assert ax.get_aspect() == 1.0
     plt.close(fig)
+
+
+def test_plot_arm_writes_png(tmp_path):
+    env = ArmTrackingEnv(num_joints=5, num_features=3, horizon=8)
+    plot_arm(env, 0.1 * torch.ones(5, 3), tmp_path / "arm.png", title="five joints")
+    data = (tmp_path / "arm.png").read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [f.name for f in tmp_path.iterdir()] == ["arm.png"]  # no temporary file left
+
+
+def test_task_modules_do_not_import_matplotlib():
+    """The figure code lives in torch_pepper.plotting and imports matplotlib only when drawing."""
+    code = (
+        "import sys\n"
+        "import torch_pepper.tasks.arm, torch_pepper.tasks.bukin, torch_pepper.plotting\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('matplotlib', 'pybullet'))\n"
+        "print(' '.join(bad))\n"
+        "sys.exit(1 if bad else 0)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, f"imported: {proc.stdout.strip()} {proc.stderr[-2000:]}"

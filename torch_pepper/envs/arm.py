@@ -15,7 +15,6 @@ Pieces:
 - :func:`ellipse_target`: the target trajectory ``(T, 2)``.
 - :class:`ArmTrackingEnv`: the torchrl ``EnvBase``; :meth:`ArmTrackingEnv.episode` is the
   vectorised whole-episode path for policies ``a_t = Theta phi_t``.
-- :func:`draw_arm`: the Fig. 4.1 drawing.
 
 Shapes: ``N`` joints, ``p`` features, ``T`` steps, ``*S`` / ``*B`` any leading batch dims.
 """
@@ -36,7 +35,6 @@ __all__ = [
     "ArmTrackingEnv",
     "arm_chain",
     "chain_forward_kinematics",
-    "draw_arm",
     "ellipse_target",
     "planar_arm_urdf",
     "planar_forward_kinematics",
@@ -498,59 +496,3 @@ class ArmTrackingEnv(EnvBase):
             device=self.device,
         )
         return td.refine_names(..., "time")
-
-
-# --------------------------------------------------------------------------- drawing
-
-
-def draw_arm(ax, joint_angles: torch.Tensor, target: torch.Tensor, every: int = 5):
-    """Draw the arm's configurations over a movement (thesis Fig. 4.1).
-
-    Every ``every``-th configuration (and the last) as a line through the joints with joint
-    dots, light (early) to dark (late); the target trajectory in red; the end-effector's path
-    as a dashed line. Equal aspect.
-
-    Args:
-        ax: a matplotlib ``Axes``.
-        joint_angles: ``(T, N)`` joint angles in radians (e.g. ``episode(theta)["action"]``).
-        target: ``(T, 2)`` target points (e.g. :func:`ellipse_target`).
-        every: draw one configuration out of ``every``.
-
-    Returns:
-        ``ax``.
-    """
-    import matplotlib.pyplot as plt  # lazy: matplotlib only where a figure is drawn
-
-    q = torch.as_tensor(joint_angles).detach().to("cpu", torch.float64)
-    tgt = torch.as_tensor(target).detach().to("cpu", torch.float64)
-    pos = planar_joint_positions(q)  # (T, N + 1, 2)
-    T = pos.shape[0]
-    shown = list(range(0, T, max(int(every), 1)))
-    if shown[-1] != T - 1:
-        shown.append(T - 1)
-    cmap = plt.get_cmap("Greys")
-    for k, t in enumerate(shown):
-        shade = 0.25 + 0.75 * (k / max(len(shown) - 1, 1))
-        ax.plot(
-            pos[t, :, 0].numpy(),
-            pos[t, :, 1].numpy(),
-            "-o",
-            color=cmap(shade),
-            markersize=2.5,
-            linewidth=1.0,
-            zorder=1,
-        )
-    ax.plot(tgt[:, 0].numpy(), tgt[:, 1].numpy(), "-", color="red", linewidth=1.5, label="target", zorder=2)
-    ax.plot(
-        pos[:, -1, 0].numpy(),
-        pos[:, -1, 1].numpy(),
-        "--",
-        color="tab:blue",
-        linewidth=1.2,
-        label="end-effector",
-        zorder=3,
-    )
-    ax.set_aspect("equal")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
-    return ax

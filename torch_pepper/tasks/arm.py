@@ -12,12 +12,12 @@ from pathlib import Path
 
 import torch
 
-from ..envs.arm import ArmTrackingEnv, draw_arm, ellipse_target
-from ..plotting import plot_curves, plot_latent_dims, plot_pairs, pyplot, results_table, save_figure
+from ..envs.arm import ArmTrackingEnv
+from ..plotting import plot_arm, plot_curves, plot_latent_dims, plot_pairs, results_table
 from ..runner import Task, run_task
 from ..storage import atomic_save
 
-__all__ = ["make_task", "run", "plot_arm"]
+__all__ = ["make_task", "run"]
 
 
 def metrics(td, search) -> dict[str, torch.Tensor]:
@@ -48,18 +48,6 @@ def make_task(*, device="cpu", num_joints: int = 26, on_iteration=None) -> Task:
     # so pepper-adaptive credits each step by the rewards of the steps its features drive.
     return Task(name="arm", env=env, action_dim=num_joints, feature_dim=19, metrics=metrics,
                 on_iteration=on_iteration, credit="features")
-
-
-def plot_arm(env: ArmTrackingEnv, theta: torch.Tensor, path: Path, title: str) -> None:
-    """Fig. 4.1: the arm's configurations over the movement and the target ellipse."""
-    td = env.episode(theta.unsqueeze(0))[0]  # [T]
-    q = td["action"]  # (T, N)
-    fig, ax = pyplot().subplots(figsize=(10, 4.4))
-    draw_arm(ax, q.cpu(), ellipse_target(env.num_joints, env.horizon).cpu(), every=5)
-    err = td["next", "distance"].mean().item()
-    ax.set_title(f"{title}\nmean end-effector error {err:.3f}")
-    fig.tight_layout()
-    save_figure(fig, path)
 
 
 def make_logger(kind: str, out: Path):
