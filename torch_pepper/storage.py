@@ -49,10 +49,36 @@ def atomic_write_json(path: Path, obj: Any) -> None:
 
 
 def load_checkpoint(out: Path) -> dict:
-    """The checkpoint of the run in ``out`` (``checkpoint.pt``), for ``--resume``."""
+    """The checkpoint of the run in ``out`` (``checkpoint.pt``), to resume it.
+
+    Raises:
+        FileNotFoundError: ``out`` is missing, or holds no ``checkpoint.pt`` (a run killed
+            before its first checkpoint, or a folder that is not a run's).
+        ValueError: ``checkpoint.pt`` is empty, truncated or not a checkpoint.
+        Either way the message says that the run cannot be resumed and a new run must be
+        started.
+    """
     import torch
 
-    path = Path(out) / "checkpoint.pt"
-    if not path.exists():
-        raise FileNotFoundError(f"no checkpoint to resume in {out} (expected {path})")
-    return torch.load(path, weights_only=False)
+    out = Path(out)
+    path = out / "checkpoint.pt"
+    if not out.is_dir():
+        raise FileNotFoundError(f"there is no run folder {out} to resume: start a new run")
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{out} holds no checkpoint ({path.name}; the run stopped before its first one, or the "
+            "folder is not a run's): nothing to resume, start a new run"
+        )
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path} is empty, so {out} holds no usable checkpoint: start a new run")
+    try:
+        state = torch.load(path, weights_only=False)
+    except Exception as exc:  # a truncated or foreign file fails in many ways (EOFError, UnpicklingError, ...)
+        reason = " ".join(f"{type(exc).__name__}: {exc}".split())[:200]
+        raise ValueError(
+            f"{path} is truncated or not a checkpoint ({reason}), so {out} holds no usable checkpoint: "
+            "start a new run"
+        ) from exc
+    if not (isinstance(state, dict) and isinstance(state.get("config"), dict)):
+        raise ValueError(f"{path} is not a run's checkpoint, so {out} cannot be resumed: start a new run")
+    return state
