@@ -12,11 +12,10 @@ import torch
 from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import check_env_specs
 
-from torch_pepper.envs.arm import (
-    ArmTrackingEnv,
+from torch_pepper.envs.arm import ArmTrackingEnv, ellipse_target
+from torch_pepper.envs.arm_kinematics import (
     arm_chain,
     chain_forward_kinematics,
-    ellipse_target,
     planar_arm_urdf,
     planar_forward_kinematics,
     planar_joint_positions,

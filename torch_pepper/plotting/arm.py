@@ -6,7 +6,8 @@ from pathlib import Path
 
 import torch
 
-from ..envs.arm import ellipse_target, planar_joint_positions
+from ..envs.arm import ellipse_target
+from ..envs.arm_kinematics import planar_joint_positions
 from .curves import pyplot, save_figure
 
 __all__ = ["draw_arm", "plot_arm"]
