@@ -16,7 +16,7 @@ from torch_pepper import EpisodicActor, PePPERLoss, PePPERPolicy
 from torch_pepper.envs import ArmTrackingEnv, episodic_exploration
 
 torch.set_num_threads(1)
-torch.set_flush_denormal(True)
+torch.set_flush_denormal(True)  # features far from their centres are subnormal floats: slow on CPUs
 LEARNERS, ROLLOUTS, ELITES, T, ITERATIONS = 4, 50, 25, 50, 40
 
 policy = PePPERPolicy(action_dim=26, feature_dim=19, latent_dim=11, batch_shape=(LEARNERS,),

@@ -11,17 +11,21 @@ import torch
 
 from torch_pepper import PePPERLoss, PePPERPolicy
 from torch_pepper.envs import BukinEnv
-from torch_pepper.tasks.bukin import INIT_VARIANCE, TEMPERATURE, VARIANCE_FLOOR, ridge_angle_deg
+from torch_pepper.tasks import TASKS
+from torch_pepper.tasks.bukin import ridge_angle_deg
 
 torch.set_num_threads(1)
 g = torch.Generator().manual_seed(0)
+# the command's documented choices: s0 = 4, lambda = 0.01, a variance floor of 1e-12
+defaults = TASKS["bukin"].defaults
 
 env = BukinEnv(dtype=torch.float64)
-policy = PePPERPolicy(action_dim=2, feature_dim=1, latent_dim=1, init_variance=INIT_VARIANCE,
+policy = PePPERPolicy(action_dim=2, feature_dim=1, latent_dim=1, init_variance=defaults["init_variance"],
                       generator=g, dtype=torch.float64)
 with torch.no_grad():
     policy.M.copy_(torch.tensor([[-12.0], [2.5]]))  # start off the ridge
-loss = PePPERLoss(policy, elites=5, temperature=TEMPERATURE, variance_floor=VARIANCE_FLOOR)
+loss = PePPERLoss(policy, elites=5, temperature=defaults["temperature"],
+                  variance_floor=defaults["variance_floor"])
 
 for it in range(1, 101):
     theta = policy.sample_theta(20, g)  # (20, 2, 1): 20 points
