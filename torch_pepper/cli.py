@@ -1,127 +1,286 @@
 """``torch-pepper arm|nao|bukin [options]`` (also ``python -m torch_pepper``).
 
-The defaults reproduce the thesis's setups (DESIGN "Command line").
+The commands and their defaults are the task registry, :data:`torch_pepper.tasks.TASKS`
+(the thesis's setups). The arguments are checked before anything heavy is imported: torch
+and the task's simulator are loaded only for the run. Every mistake ends in one line on
+stderr, ``torch-pepper: <what is wrong and what to do>``, with exit code 2 (1 for a failure
+during the run, 130 for an interrupt), and writes nothing.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
+import time
 from pathlib import Path
 
-import torch
+from .loggers import LOGGERS, check_logger
+from .names import ALGORITHMS
+from .tasks import COMMON_DEFAULTS, TASKS, TaskSpec, number_above, whole_number
 
-from .search import ALGORITHMS, COMPARISON
-from .tasks import bukin as _bukin
-from .tasks import nao as _nao
+__all__ = ["main", "build_parser"]
 
-DEG2 = (math.pi / 180.0) ** 2
+PROG = "torch-pepper"
 
-#: per command: algos, trials, iterations, rollouts, elites, latent_dim, init_variance (rad^2)
-DEFAULTS = {
-    "arm": dict(algos=",".join(COMPARISON), trials=30, iterations=200, rollouts=50, elites=25,
-                latent_dim=11, init_variance=15 * DEG2, variance_floor=1e-6),
-    "nao": dict(algos="pepper", trials=1, iterations=30, rollouts=20, elites=5,
-                latent_dim=_nao.LATENT_DIM, init_variance=_nao.INIT_VARIANCE,
-                variance_floor=_nao.VARIANCE_FLOOR),
-    "bukin": dict(algos="pepper", trials=10, iterations=100, rollouts=20, elites=5, latent_dim=1,
-                  init_variance=_bukin.INIT_VARIANCE, variance_floor=_bukin.VARIANCE_FLOOR),
-}
+#: The options that make up a run's configuration (``RunConfig``'s fields, the checkpoint's
+#: ``config``); a resumed run takes them from its checkpoint.
+CONFIG_OPTIONS = ("algos", "trials", "iterations", "rollouts", "elites", "latent_dim", "init_variance",
+                  "seed", "device", "variance_floor", "estep", "checkpoint_every")
+
+
+class UsageError(Exception):
+    """A command line that cannot run: its message becomes the one line on stderr."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # argparse prints the usage too; one line is enough
+        raise UsageError(f"{message} (see {self.prog} --help)")
 
 
 def _latent_dim(text: str) -> int | str:
     if text == "auto":
         return text
     try:
-        return int(text)
+        return whole_number(1)(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1 or 'auto', got {text!r}") from None
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--latent-dim takes an integer or 'auto', not {text!r}") from None
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number of seconds >= 0, got {text!r}")
+    return value
+
+
+class _Version(argparse.Action):
+    """``--version``: the installed package's version, looked up only when asked (importlib.metadata
+    takes ~0.1 s to import, a tenth of the start-up budget)."""
+
+    def __init__(self, option_strings, dest, **kw) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help="print the version and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        from importlib import metadata
+
+        try:
+            version = metadata.version("torch-pepper")
+        except metadata.PackageNotFoundError:  # a source tree on PYTHONPATH, not installed
+            version = "unknown (not installed)"
+        print(f"{PROG} {version}")
+        parser.exit()
+
+
+def _shown(value) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _add_task(sub, spec: TaskSpec) -> None:
+    d = {**COMMON_DEFAULTS, **spec.defaults}
+    p = sub.add_parser(spec.name, help=spec.help, description=spec.help + ".")
+
+    def add(flag: str, help: str, **kw) -> None:
+        key = flag[2:].replace("-", "_")
+        shown = f" (default: {_shown(d[key])})" if key in d else ""
+        p.add_argument(flag, default=None, help=help + shown, **kw)
+
+    # every option defaults to None, so that main() knows which were given (see --resume)
+    add("--algos", f"comma-separated algorithms, from: {', '.join(ALGORITHMS)}", metavar="A,B")
+    add("--trials", "independent trials, batched", type=whole_number(1), metavar="N")
+    add("--iterations", "updates per trial", type=whole_number(1), metavar="N")
+    add("--rollouts", "H, rollouts per iteration", type=whole_number(1), metavar="H")
+    add("--elites", "k, best rollouts used per update (at most H)", type=whole_number(1), metavar="K")
+    add("--latent-dim", f"n, PePPER's latent dims (1 to {spec.action_dim}), or 'auto' (pruned and grown while "
+        "learning)", type=_latent_dim, metavar="N")
+    add("--init-variance", "s0, initial exploration variance per parameter (rad^2)", type=number_above(0.0), metavar="S0")
+    add("--variance-floor", "lower bound of every exploration variance after an update (> 0)",
+        type=number_above(0.0), metavar="V")
+    add("--estep", "PePPER's E-step with the new mean or the thesis's literal order",
+        choices=["new-mean", "old-mean"])
+    add("--seed", "seed of every random draw", type=whole_number(0), metavar="N")
+    add("--device", "torch device of the searches and the env", metavar="DEV")
+    add("--threads", "torch and BLAS threads", type=whole_number(1), metavar="N")
+    add("--out", f"output folder (default: runs/{spec.name})", type=Path, metavar="DIR")
+    add("--resume", "continue the run in this folder, with its own settings", type=Path, metavar="DIR")
+    add("--checkpoint-every", "least seconds between checkpoints, at least 10x the time one takes "
+        "(0: after every iteration)", type=_seconds, metavar="S")
+    add("--logger", "torchrl logger for the per-iteration metrics (written under the output folder)",
+        choices=LOGGERS)
+    for option in spec.options:
+        add(option.flag, option.help, type=option.parse, metavar=option.metavar)
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torch-pepper", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    for name, d in DEFAULTS.items():
-        p = sub.add_parser(name, help=f"the thesis's {name} experiment",
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-        p.add_argument("--algos", default=d["algos"], help=f"comma-separated, from {','.join(ALGORITHMS)}")
-        p.add_argument("--trials", type=int, default=d["trials"], help="independent trials, batched")
-        p.add_argument("--iterations", type=int, default=d["iterations"], help="updates per trial")
-        p.add_argument("--rollouts", type=int, default=d["rollouts"], help="H, rollouts per iteration")
-        p.add_argument("--elites", type=int, default=d["elites"], help="k, best rollouts used per update")
-        p.add_argument("--latent-dim", type=_latent_dim, default=d["latent_dim"],
-                       help="n, PePPER's latent dims, or 'auto' (pruned and grown while learning)")
-        p.add_argument("--init-variance", type=float, default=d["init_variance"],
-                       help="s0, initial exploration variance per parameter (rad^2)")
-        p.add_argument("--variance-floor", type=float, default=d["variance_floor"],
-                       help="lower bound of every exploration variance after an update")
-        p.add_argument("--estep", choices=["new-mean", "old-mean"], default="new-mean",
-                       help="PePPER's E-step with the new mean (default) or the thesis's literal order")
-        p.add_argument("--seed", type=int, default=0)
-        p.add_argument("--device", default="cpu")
-        p.add_argument("--threads", type=int, default=1,
-                       help="torch and BLAS threads: 1 is fastest for these small batched ops on 2 cores")
-        p.add_argument("--out", type=Path, default=None, help=f"output folder (default runs/{name})")
-        p.add_argument("--resume", type=Path, default=None, help="continue the run in this folder")
-        p.add_argument("--no-progress", action="store_true", help="no progress bars")
-        p.add_argument("--checkpoint-every", type=float, default=2.0,
-                       help="least seconds between checkpoints, at least 10x the time one takes (0: after every iteration)")
-        if name == "arm":
-            p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"],
-                           help="torchrl logger for the per-iteration metrics (written under --out)")
-        if name == "nao":
-            p.add_argument("--workers", type=int, default=2, help="pybullet worker processes")
-        if name == "bukin":
-            p.add_argument("--temperature", type=float, default=_bukin.TEMPERATURE,
-                           help="lambda of the reward exp(-lambda f)")
+    """The parser of every command in :data:`~torch_pepper.tasks.TASKS`."""
+    parser = _Parser(prog=PROG, description="PePPER policy search (K. S. Luck 2014) with PoWER and CMA-ES "
+                     "baselines on the thesis's experiments.")
+    parser.add_argument("--version", action=_Version)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join(TASKS) + "}")
+    for spec in TASKS.values():
+        _add_task(sub, spec)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    torch.set_num_threads(max(1, args.threads))
-    # numpy's BLAS too (pycma's eigendecompositions): with 2 threads on a busy 2-core
-    # machine one 494 x 494 eigh took 1 s instead of 20 ms
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(max(1, args.threads))
-    torch.set_flush_denormal(True)  # far-off Gaussian features are float32 denormals: 8x slower matmuls
-    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+def _check_algos(text: str) -> list[str]:
+    algos = [a.strip() for a in text.split(",") if a.strip()]
+    if not algos:
+        raise UsageError(f"--algos {text!r} names no algorithm; give one or more of {','.join(ALGORITHMS)}")
     unknown = [a for a in algos if a not in ALGORITHMS]
     if unknown:
-        print(f"torch-pepper: unknown algorithm(s) {unknown}; choose from {', '.join(ALGORITHMS)}", file=sys.stderr)
-        return 2
-    if not 1 <= args.elites <= args.rollouts:
-        print(f"torch-pepper: --elites {args.elites} must be between 1 and --rollouts {args.rollouts}", file=sys.stderr)
-        return 2
-    from .runner import RunConfig
+        raise UsageError(f"unknown algorithm(s) {','.join(unknown)} in --algos; choose from {','.join(ALGORITHMS)}")
+    twice = sorted({a for a in algos if algos.count(a) > 1})
+    if twice:
+        raise UsageError(f"--algos names {','.join(twice)} more than once; name each algorithm once")
+    return algos
+
+
+def _check_writable(folder: Path, flag: str) -> None:
+    """``folder`` is, or can be made, a folder this process can write in."""
+    if folder.exists() and not folder.is_dir():
+        raise UsageError(f"{flag} {folder} is a file, not a folder; choose a folder")
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UsageError(f"{flag} {folder} lies under the file {existing}; choose a folder path")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UsageError(f"{flag} {folder}: no permission to write in {existing}; choose a folder you can write to")
+
+
+def _resumed_config(args, spec: TaskSpec, given: set[str]) -> dict:
+    """The checkpoint's configuration, after refusing another task's run and options that differ."""
     from .storage import load_checkpoint
 
-    if args.resume is not None:  # the checkpoint's own configuration, so the run is the same
-        out = args.resume
-        cfg = RunConfig(**load_checkpoint(out)["config"])
-    else:
-        out = args.out or Path("runs") / args.command
-        cfg = RunConfig(
-            algos=algos, trials=args.trials, iterations=args.iterations, rollouts=args.rollouts,
-            elites=args.elites, latent_dim=args.latent_dim, init_variance=args.init_variance,
-            seed=args.seed, device=args.device, variance_floor=args.variance_floor, estep=args.estep,
-            checkpoint_every=args.checkpoint_every,
-        )
-        if args.command == "bukin":
-            cfg.extra["temperature"] = args.temperature
-    progress, resume = not args.no_progress, args.resume is not None
-    if args.command == "bukin":
-        _bukin.run(cfg, out, progress=progress, resume=resume)
-    elif args.command == "nao":
-        _nao.run(cfg, out, progress=progress, workers=args.workers, resume=resume)
-    elif args.command == "arm":
-        from .tasks.arm import run
+    state = load_checkpoint(args.resume)
+    task = state.get("task") or state.get("results", {}).get("task")
+    if task is not None and task != spec.name:
+        raise UsageError(f"{args.resume} holds a {task} run, not a {spec.name} run; resume it with "
+                         f"{PROG} {task} --resume {args.resume}")
+    config = state["config"]
+    run_values = dict(config, **config.get("extra", {}))
+    differ = []
+    for key in sorted(given & set(run_values)):
+        value = getattr(args, key)
+        if key == "algos":
+            value = _check_algos(value)
+            run_value = list(run_values[key])
+        else:
+            run_value = run_values[key]
+        if value != run_value:
+            differ.append(f"--{key.replace('_', '-')} {_shown(value)} (the run's: {_shown(run_value)})")
+    if differ:
+        raise UsageError(f"{', '.join(differ)} differ from the run in {args.resume}; resume without them, "
+                         "or start a new run with them in another --out")
+    return config
 
-        run(cfg, out, progress=progress, logger=args.logger, resume=resume)
-    print(f"results in {out}/results.json")
+
+def _prepare(argv: list[str] | None):
+    """Parse and check everything that needs no torch; returns (args, spec, config)."""
+    args = build_parser().parse_args(argv)
+    spec = TASKS[args.command]
+    given = {k for k, v in vars(args).items() if v is not None and k not in ("command", "no_progress")}
+    for key, value in {**COMMON_DEFAULTS, **spec.defaults}.items():
+        if getattr(args, key, None) is None:
+            setattr(args, key, value)
+    try:
+        check_logger(args.logger)
+    except ModuleNotFoundError as exc:
+        raise UsageError(str(exc)) from None
+    if args.resume is not None:
+        if "out" in given and Path(args.out).resolve() != Path(args.resume).resolve():
+            raise UsageError(f"--out {args.out} and --resume {args.resume} differ; a resumed run writes into "
+                             "its own folder: drop --out")
+        args.out = args.resume
+        config = _resumed_config(args, spec, given)
+    else:
+        algos = _check_algos(args.algos)
+        if args.elites > args.rollouts:
+            raise UsageError(f"--elites {args.elites} must be at most --rollouts {args.rollouts}")
+        if args.latent_dim != "auto" and args.latent_dim > spec.action_dim:
+            raise UsageError(f"--latent-dim {args.latent_dim} exceeds the {spec.name} task's {spec.action_dim} "
+                             f"action dims; give 1 to {spec.action_dim} or 'auto'")
+        args.out = args.out if args.out is not None else Path("runs") / spec.name
+        config = {key: getattr(args, key) for key in CONFIG_OPTIONS}
+        config["algos"] = algos
+        config["extra"] = {o.name: getattr(args, o.name) for o in spec.options if o.in_config}
+    _check_writable(Path(args.out), "--resume" if args.resume is not None else "--out")
+    return args, spec, config
+
+
+def _check_device(device: str) -> None:
+    import torch
+
+    try:
+        torch.empty(0, device=device)
+    except Exception as exc:  # RuntimeError for a bad name, AssertionError for a build without it
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UsageError(f"device {device!r} cannot be used ({reason}); choose one this machine has, "
+                         "e.g. --device cpu") from None
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(f"{type(exc).__name__}: {exc}".split())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run a command; returns the exit code (0 done, 2 bad command line, 1 failed run)."""
+    started = time.time()
+    try:
+        args, spec, config = _prepare(argv)
+        _check_device(config["device"])
+    except SystemExit as exc:  # --help, --version
+        return int(exc.code or 0)
+    except UsageError as exc:
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, ValueError) as exc:  # load_checkpoint's: no usable checkpoint
+        print(f"{PROG}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    from .loggers import make_logger
+    from .runner import RunConfig
+
+    torch.set_num_threads(args.threads)
+    threadpool_limits(args.threads)  # numpy's BLAS too (pycma's eigendecompositions)
+    torch.set_flush_denormal(True)  # far-off Gaussian features are float32 denormals: 8x slower matmuls
+    out, resume = Path(args.out), args.resume is not None
+    cfg = RunConfig(**config)
+    options = {o.name: getattr(args, o.name) for o in spec.options if not o.in_config}
+    try:
+        run = spec.load()
+        logger = make_logger(args.logger, out, spec.name)
+        run(cfg, out, progress=not args.no_progress, resume=resume, logger=logger, **options)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted{_what_is_left(spec, out, started)}", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        print(f"{PROG}: the run failed: {_one_line(exc)}{_what_is_left(spec, out, started)}", file=sys.stderr)
+        return 1
+    results = out / "results.json"
+    if not results.is_file():
+        print(f"{PROG}: the run ended without writing {results}", file=sys.stderr)
+        return 1
+    print(f"results in {results}")
     return 0
+
+
+def _what_is_left(spec: TaskSpec, out: Path, started: float) -> str:
+    """``"; the results so far are in ...; continue with ..."`` for what the failed run wrote."""
+    fresh = lambda p: p.is_file() and p.stat().st_mtime >= started - 1  # noqa: E731
+    text = ""
+    if fresh(out / "results.json"):
+        text += f"; the results so far are in {out / 'results.json'}"
+    if (out / "checkpoint.pt").is_file():
+        text += f"; continue with: {PROG} {spec.name} --resume {out}"
+    return text
 
 
 if __name__ == "__main__":  # pragma: no cover

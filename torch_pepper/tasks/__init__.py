@@ -1,1 +1,218 @@
-"""The thesis's experiments as runnable tasks (``torch-pepper arm|nao|bukin``)."""
+"""The thesis's experiments as runnable tasks: ``torch-pepper arm|nao|bukin``.
+
+:data:`TASKS` is the registry the command line is built from: per command, its help line,
+its default settings (the numbers of the thesis's setups and the documented choices where
+the thesis gives none), its task-only options, and the module whose ``run`` is imported only
+when the command runs. This module imports neither torch, pybullet nor matplotlib, so
+``torch-pepper --help`` starts at once. Adding a task is one new :class:`TaskSpec` entry and
+a module with ``run(cfg, out, *, progress=True, resume=False, logger=None, **options)``.
+
+>>> TASKS["bukin"].defaults["variance_floor"]
+1e-12
+>>> sorted(TASKS)
+['arm', 'bukin', 'nao']
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from importlib import import_module
+from types import MappingProxyType
+from typing import Any
+
+from ..names import COMPARISON
+
+__all__ = ["TASKS", "COMMON_DEFAULTS", "TaskOption", "TaskSpec", "number_above", "whole_number"]
+
+
+def number_above(low: float) -> Callable[[str], float]:
+    """A parser of finite numbers ``> low`` (for ``argparse``'s ``type=``).
+
+    >>> number_above(0.0)("0.5")
+    0.5
+    """
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and value > low):
+            raise argparse.ArgumentTypeError(f"expected a finite number > {low:g}, got {text!r}")
+        return value
+
+    parse.__name__ = f"number above {low:g}"
+    return parse
+
+
+def whole_number(low: int) -> Callable[[str], int]:
+    """A parser of integers ``>= low`` (for ``argparse``'s ``type=``).
+
+    >>> whole_number(1)("3")
+    3
+    """
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = low - 1
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {low}, got {text!r}")
+        return value
+
+    parse.__name__ = f"whole number >= {low}"
+    return parse
+
+
+@dataclass(frozen=True)
+class TaskOption:
+    """A command-line option only one task has.
+
+    Attributes:
+        name: the key in :attr:`TaskSpec.defaults` and in the run (``--name-with-dashes``).
+        parse: ``str -> value``; raises ``argparse.ArgumentTypeError`` on bad input.
+        help: one line for ``--help``.
+        metavar: the value's name in ``--help``.
+        in_config: True if the value changes results: it then travels in ``RunConfig.extra``
+            (and so in ``results.json`` and the checkpoint's configuration); False: it is a
+            keyword of the task's ``run`` (e.g. how many worker processes).
+    """
+
+    name: str
+    parse: Callable[[str], Any]
+    help: str
+    in_config: bool
+    metavar: str = "X"
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.name.replace("_", "-")
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One command of ``torch-pepper``.
+
+    Attributes:
+        name: the command (``"arm"``), also ``results.json``'s ``"task"``.
+        help: one line for ``torch-pepper --help``.
+        module: the module whose ``run`` the command calls, imported only then.
+        action_dim: ``d``, the bound of ``--latent-dim``.
+        defaults: the command's defaults of ``algos``, ``trials``, ``iterations``,
+            ``rollouts``, ``elites``, ``latent_dim``, ``init_variance`` (rad^2 per parameter),
+            ``variance_floor`` and of each of its :attr:`options`.
+        options: its task-only options.
+    """
+
+    name: str
+    help: str
+    module: str
+    action_dim: int
+    defaults: Mapping[str, Any]
+    options: tuple[TaskOption, ...] = ()
+
+    def load(self) -> Callable[..., dict]:
+        """The task's ``run`` (imports torch and the task's simulator)."""
+        return import_module(self.module).run
+
+
+#: The settings every command shares, with the same default.
+COMMON_DEFAULTS = MappingProxyType({
+    "seed": 0,
+    "device": "cpu",
+    "estep": "new-mean",
+    # 1 is fastest for these small batched ops on 2 cores (numpy's BLAS too: there, with
+    # 2 threads one 494 x 494 eigh of pycma took 1 s instead of 20 ms)
+    "threads": 1,
+    "checkpoint_every": 2.0,
+    "logger": "csv",
+})
+
+DEG2 = (math.pi / 180.0) ** 2  # one deg^2 in rad^2
+
+ARM = TaskSpec(
+    name="arm",
+    help="the thesis's arm experiment (Sec. 4.1, Fig. 4.1, 4.3, 4.4)",
+    module="torch_pepper.tasks.arm",
+    action_dim=26,
+    # The thesis's setup: 26 joints, 50 rollouts, the 25 best, 200 iterations, n = 11,
+    # 30 trials, all seven algorithms from the same 15 deg^2 exploration per parameter.
+    defaults=MappingProxyType(dict(
+        algos=",".join(COMPARISON), trials=30, iterations=200, rollouts=50, elites=25,
+        latent_dim=11, init_variance=15 * DEG2, variance_floor=1e-6,
+    )),
+)
+
+NAO = TaskSpec(
+    name="nao",
+    help="the thesis's NAO experiment: stand on one leg (Sec. 4.2, Fig. 4.5-4.8)",
+    module="torch_pepper.tasks.nao",
+    action_dim=26,
+    defaults=MappingProxyType(dict(
+        # The thesis's setup: PePPER (diagonal), 20 rollouts, the 5 best, 30 iterations.
+        algos="pepper", trials=1, iterations=30, rollouts=20, elites=5,
+        # n = 5 latent dims of the 26-dim action space. A lift needs a few coordinated
+        # groups (the weight shift: both hip rolls with both ankle rolls; the left leg's
+        # hip, knee and ankle pitch; the arms and head for balance), so a handful of
+        # directions; with 20 rollouts and 5 elites per update, n must stay well below the
+        # 25 samples that estimate W.
+        latent_dim=5,
+        # s0 = 0.01 rad^2 per parameter (0.1 rad = 5.7 deg standard deviation), half in W,
+        # half in D (the policy's fixed split). Measured on 4 trials (seed 0, before the
+        # reward's 6 cm cap), fraction of the first iteration's 20 rollouts that fell and
+        # successes after 5 iterations: s0 = 0.01: 38 %, 0/4 (2/4 at iteration 7); 0.03:
+        # 85 %, 1/4; and with reward variants (top_weight 0.5, partly head weight 0.25 and a
+        # 0.003 floor) 0.02: 70 %, 1/4; 0.015: 61 %, 0/4 (2/4 at iteration 4, 0/4 at 7: mean
+        # policies falling) -- a larger s0 sometimes lifts sooner but leaves few non-falling
+        # rollouts to learn from and a mean policy on the edge of balance (mean policies
+        # that fell: up to 2/4). The scripted lift needs offsets of 0.25-0.7 rad, a few
+        # standard deviations of s0 = 0.01.
+        init_variance=0.01,
+        # rad^2: a numerical floor only. EM did not collapse the exploration here (the mean
+        # variance per parameter settles at ~0.006 rad^2 after a few iterations with
+        # s0 = 0.01), so a floor that binds was not needed.
+        variance_floor=1e-6,
+        workers=2,
+    )),
+    options=(
+        TaskOption("workers", whole_number(0), "pybullet worker processes (0 or 1: none, in this process)",
+                   in_config=False, metavar="N"),
+    ),
+)
+
+BUKIN = TaskSpec(
+    name="bukin",
+    help="the thesis's sixth Bukin function (Sec. 4.3, Fig. 4.10)",
+    module="torch_pepper.tasks.bukin",
+    action_dim=2,
+    # The thesis's setup: 20 samples, the 5 best, 100 iterations, n = 1, 10 trials. The
+    # other numbers are documented choices, measured over 10 trials, seed 0:
+    defaults=MappingProxyType(dict(
+        algos="pepper", trials=10, iterations=100, rollouts=20, elites=5, latent_dim=1,
+        # s0 = 4 per coordinate (std 2): the start is up to ~5 away from the ridge, and
+        # top-k EM shrinks the exploration geometrically, so a smaller start (s0 = 1) leaves
+        # 1-3 of 10 trials stuck off the ridge (f ~ 50-150) in float64 runs of seeds 0-2,
+        # while s0 = 4 puts the mean on the ridge in all of them (median f 0.10, 0.18, 0.42;
+        # W aligned within 10 deg in 10/10 trials each).
+        init_variance=4.0,
+        # On the ridge f = 100 sqrt(|dy|), so f(mean) < 0.5 needs the exploration across
+        # the ridge to reach |dy| ~ 1e-5; the library's default floor 1e-6 (std 1e-3) would
+        # hold f near 3.
+        variance_floor=1e-12,
+        # lambda of the reward exp(-lambda f), through the library's log-space transform:
+        # within the 5 elites the weights then still tell samples apart on the ridge
+        # (f differences of ~1-100), without collapsing onto the single best one.
+        temperature=0.01,
+    )),
+    options=(
+        TaskOption("temperature", number_above(0.0), "lambda of the reward exp(-lambda f)", in_config=True,
+                   metavar="LAMBDA"),
+    ),
+)
+
+#: Every command, by name.
+TASKS: Mapping[str, TaskSpec] = MappingProxyType({t.name: t for t in (ARM, NAO, BUKIN)})

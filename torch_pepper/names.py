@@ -1,0 +1,25 @@
+"""The algorithm names of the command line and ``results.json``, importable without torch.
+
+The builders behind these names are :mod:`torch_pepper.search`'s registry, whose keys equal
+:data:`ALGORITHMS` (a test checks it); this module exists so that ``torch-pepper --help``
+can list and check the names without importing torch.
+"""
+
+from __future__ import annotations
+
+__all__ = ["ALGORITHMS", "COMPARISON"]
+
+#: Every algorithm name, in the order the command line lists them.
+ALGORITHMS = (
+    "pepper",
+    "pepper-isotropic",
+    "power-static",
+    "power-diagonal",
+    "power-full",
+    "power-joint",
+    "cmaes",
+    "pepper-adaptive",
+)
+
+#: The seven algorithms of the thesis's comparison (DESIGN), run by ``torch-pepper arm``.
+COMPARISON = ALGORITHMS[:7]
