@@ -322,7 +322,7 @@ def test_bad_input_raises_clear_errors():
         loss.em_step(td[0])
     with pytest.raises(ValueError, match="latent_dim"):
         PePPERPolicy(action_dim=3, feature_dim=2, latent_dim=4)
-    with pytest.raises(ValueError, match="exploration"):
+    with pytest.raises(KeyError, match="exploration"):
         PoWERLoss(power("diagonal"), elites=4).em_step(td.exclude(("exploration", "theta")))
     # nothing was written by the failed calls
     assert torch.equal(pol.M, torch.zeros_like(pol.M))

@@ -3,6 +3,7 @@ the action space, K. S. Luck 2014), PoWER and CMA-ES baselines, as TorchRL piece
 
 from . import functional
 from .features import GaussianTimeFeatures
+from .latent import LatentDimRule
 from .objectives import PePPERLoss, PoWERLoss
 from .policies import EpisodicActor, PePPERPolicy, PoWERPolicy
 
@@ -12,6 +13,7 @@ __all__ = [
     "functional",
     "GaussianTimeFeatures",
     "PePPERPolicy",
+    "LatentDimRule",
     "PoWERPolicy",
     "EpisodicActor",
     "PePPERLoss",

@@ -15,10 +15,12 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
-from torch.distributions import Distribution, Independent, LowRankMultivariateNormal, MultivariateNormal, Normal
+from torch.distributions import Distribution, LowRankMultivariateNormal
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from .covariances import power_covariance
 from .functional import latent_column_variances
+from .latent import AutoLatentDim, LatentDimRule
 
 __all__ = ["PePPERPolicy", "PoWERPolicy", "EpisodicActor", "THETA_KEY", "DEFAULT_INIT_VARIANCE"]
 
@@ -113,8 +115,9 @@ class PePPERPolicy(_EpisodicPolicy):
 
     Args:
         action_dim: ``d``. feature_dim: ``p``. latent_dim: ``n <= d``, or ``"auto"``: ``W``
-            gets ``max_latent_dim`` columns (default ``d``), all active at the start, and
-            :class:`~torch_pepper.PePPERLoss` prunes and regrows them while learning (a pruned
+            gets ``max_latent_dim`` columns (default ``d``), all active at the start, and the
+            policy's :class:`~torch_pepper.latent.AutoLatentDim` (:attr:`latent_adapter`,
+            settings ``latent_rule``) prunes and regrows them after every EM update (a pruned
             column is zero; :attr:`active_latent_dims` counts the others, per learner).
         noise: ``"diagonal"`` (Alg. 2: ``D`` is ``(*B, d)``) or ``"isotropic"`` (Alg. 1: one
             ``sigma^2``, stored as ``D`` of shape ``(*B, 1)``).
@@ -124,6 +127,8 @@ class PePPERPolicy(_EpisodicPolicy):
         batch_shape: leading learner dims ``*B``.
         generator: draws ``W0`` (``W`` must never start at zero: a zero column is an EM fixed
             point).
+        latent_rule: the prune/grow settings of ``latent_dim="auto"``
+            (:class:`~torch_pepper.latent.LatentDimRule`; defaults if None).
 
     >>> pol = PePPERPolicy(action_dim=4, feature_dim=3, latent_dim=2, batch_shape=(5,))
     >>> pol.sample_theta(7).shape
@@ -148,6 +153,7 @@ class PePPERPolicy(_EpisodicPolicy):
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
         max_latent_dim: int | None = None,
+        latent_rule: LatentDimRule | None = None,
     ) -> None:
         super().__init__(
             action_dim=action_dim,
@@ -157,30 +163,31 @@ class PePPERPolicy(_EpisodicPolicy):
             dtype=dtype,
             device=device,
         )
-        self.auto_latent = latent_dim == "auto"
-        if self.auto_latent:
-            if noise != "diagonal":
+        if noise not in ("diagonal", "isotropic"):
+            raise ValueError(f"noise must be 'diagonal' or 'isotropic', got {noise!r}")
+        self.noise, self.isotropic = noise, noise == "isotropic"
+        auto = latent_dim == "auto"
+        if auto:
+            if self.isotropic:
                 raise ValueError("latent_dim='auto' needs noise='diagonal' (a pruned column's variance moves into D)")
             latent_dim = action_dim if max_latent_dim is None else max_latent_dim
         elif isinstance(latent_dim, str):
             raise ValueError(f"latent_dim must be an int or 'auto', got {latent_dim!r}")
-        if noise not in ("diagonal", "isotropic"):
-            raise ValueError(f"noise must be 'diagonal' or 'isotropic', got {noise!r}")
         if not 1 <= latent_dim <= action_dim:
             raise ValueError(
                 f"latent_dim n={latent_dim} must be between 1 and action_dim d={action_dim}: "
                 "the latent space is a subspace of the action space"
             )
-        self.noise, self.latent_dim = noise, int(latent_dim)
+        self.latent_dim = int(latent_dim)
         s0 = self.init_variance
         W0 = self._noise((*self.batch_shape, action_dim, latent_dim), generator) * math.sqrt(
             s0 / (2 * latent_dim)
         )
         self.W = nn.Parameter(W0)
-        nd = action_dim if noise == "diagonal" else 1
+        nd = 1 if self.isotropic else action_dim
         self.D = nn.Parameter(torch.full((*self.batch_shape, nd), s0 / 2, **self._factory))
-        # iterations until an auto-dim learner may prune or grow again (set after either move)
-        self.register_buffer("cooldown", torch.zeros(self.batch_shape, dtype=torch.long, device=device))
+        #: ``latent_dim="auto"``: the prune/grow rule with its cooldown state; else None
+        self.latent_adapter = AutoLatentDim(self.batch_shape, latent_rule, device=device) if auto else None
 
     @property
     def active_latent_dims(self) -> Tensor:
@@ -225,7 +232,9 @@ class PoWERPolicy(_EpisodicPolicy):
         covariance: ``"static"`` (``Sigma_i = s0 I``, fixed), ``"diagonal"`` (one variance per
             parameter, ``var``: ``(*B, d, p)``), ``"full"`` (``Sigma``: ``(*B, d, p, p)``, one
             ``p x p`` per action dim) or ``"joint"`` (one ``d x d`` covariance ``S`` over the
-            action dims shared by all features: ``Theta = M + L G``, ``S = L L^T``).
+            action dims shared by all features: ``Theta = M + L G``, ``S = L L^T``). Chosen
+            once: :attr:`kind` is the :class:`~torch_pepper.covariances.PoWERCovariance`
+            that samples, updates and scores it.
         init_variance: ``s0`` per parameter (rad^2); every variant starts at ``s0 I``.
 
     >>> pol = PoWERPolicy(action_dim=4, feature_dim=3, covariance="full")
@@ -252,34 +261,15 @@ class PoWERPolicy(_EpisodicPolicy):
             dtype=dtype,
             device=device,
         )
-        d, p, s0, B = action_dim, feature_dim, self.init_variance, self.batch_shape
-        f = self._factory
-        if covariance == "static":
-            self.register_buffer("var", torch.full((*B, d, p), s0, **f))
-        elif covariance == "diagonal":
-            self.var = nn.Parameter(torch.full((*B, d, p), s0, **f))
-        elif covariance == "full":
-            self.Sigma = nn.Parameter(s0 * torch.eye(p, **f).expand(*B, d, p, p).clone())
-        elif covariance == "joint":
-            self.S = nn.Parameter(s0 * torch.eye(d, **f).expand(*B, d, d).clone())
-        else:
-            raise ValueError(
-                f"covariance must be 'static', 'diagonal', 'full' or 'joint', got {covariance!r}"
-            )
+        self.kind = power_covariance(covariance)
+        self.kind.create(self, self.init_variance)
         self.covariance = covariance
 
     def sample_theta(self, num_rollouts, generator=None):
         R = self._rollout_shape(num_rollouts)
         view = lambda x: self._spread(x, len(R))  # noqa: E731
         G = self._noise((*self.batch_shape, *R, self.action_dim, self.feature_dim), generator)
-        if self.covariance in ("static", "diagonal"):
-            E = view(self.var.sqrt()) * G
-        elif self.covariance == "full":
-            L = torch.linalg.cholesky(self.Sigma)  # (*B, d, p, p)
-            E = (view(L) @ G.unsqueeze(-1)).squeeze(-1)  # row i: L_i g_i
-        else:
-            E = view(torch.linalg.cholesky(self.S)) @ G  # L G
-        return view(self.M) + E
+        return view(self.M) + self.kind.sample(self, G, view)
 
     def distribution(self, features: Tensor) -> Distribution:
         """The action marginal for ``features: (*B, *S, p)``.
@@ -287,17 +277,8 @@ class PoWERPolicy(_EpisodicPolicy):
         ``joint``: ``N(M phi, |phi|^2 S)``; otherwise independent action dims with variance
         ``phi^T Sigma_i phi`` (PoWER never correlates action dimensions).
         """
-        loc = self.forward(features)
         extra = features.dim() - 1 - len(self.batch_shape)
-        view = lambda x: self._spread(x, extra)  # noqa: E731
-        if self.covariance == "joint":
-            sq = (features * features).sum(-1)[..., None, None]
-            return MultivariateNormal(loc, covariance_matrix=sq * view(self.S))
-        if self.covariance == "full":
-            var = torch.einsum("...p,...ipq,...q->...i", features, view(self.Sigma), features)
-        else:
-            var = ((features * features).unsqueeze(-2) * view(self.var)).sum(-1)
-        return Independent(Normal(loc, var.sqrt()), 1)
+        return self.kind.distribution(self, features, self.forward(features), lambda x: self._spread(x, extra))
 
 
 class EpisodicActor(TensorDictModuleBase):

@@ -1,0 +1,91 @@
+"""The maths of PePPER and PoWER as pure tensor functions (thesis Ch. 2-3).
+
+No state, no ``nn.Module``, no TensorDict: every function takes tensors and returns tensors,
+batched over any leading learner dims ``*B``. Equation numbers are the thesis's
+(K. S. Luck, *Latent Space Reinforcement Learning*, TU Darmstadt 2014). One module per
+equation group, every public function re-exported here:
+
+- :mod:`.rewards`: reward checks, masks, reward-to-go (2.16), the exponential transform
+  (2.13), the safe power-of-two scale, elite selection, feature credit;
+- :mod:`.reps`: episode-based REPS weights (beyond the thesis);
+- :mod:`.pepper`: the mean (3.16), the E-step (3.12, 3.13), W (3.20), D (3.31) / sigma^2
+  (3.23), and the log-likelihoods they are stationary points of;
+- :mod:`.power`: PoWER's covariance updates (2.17) and power-joint's;
+- :mod:`.latent`: the automatic latent dimension's column operations.
+
+Shapes: ``d`` action dims, ``p`` features, ``n`` latent dims, ``H`` rollouts, ``T`` steps,
+``N`` samples (the selected rollouts' unmasked steps flattened, ``N = k T``).
+
+Samples that must not count (steps after an episode's end, rollouts not selected) simply
+carry ``Q = 0``: every sum below is weighted by ``Q``, so they drop out exactly.
+
+>>> import torch
+>>> r = torch.tensor([[1.0, 2.0, 3.0]])
+>>> reward_to_go(r)
+tensor([[6., 5., 3.]])
+"""
+
+from .latent import grow_latent_column, latent_column_variances, principal_axes, prune_latent_column
+from .pepper import (
+    feature_weights,
+    gaussian_log_likelihood,
+    latent_moments,
+    mean_update,
+    pepper_e_step,
+    pepper_expected_log_likelihood,
+    pepper_marginal_log_likelihood,
+    pepper_noise_update,
+    pepper_w_update,
+)
+from .power import (
+    floor_covariance,
+    power_covariance_update,
+    power_diagonal_update,
+    power_full_update,
+    power_joint_update,
+)
+from .reps import reps_kl, reps_temperature, reps_weights
+from .rewards import (
+    check_rewards,
+    effective_sample_size,
+    exp_reward,
+    feature_credit,
+    gather_rollouts,
+    reward_scale,
+    reward_to_go,
+    select_elites,
+    valid_mask,
+)
+
+__all__ = [
+    "check_rewards",
+    "valid_mask",
+    "reward_to_go",
+    "reward_scale",
+    "exp_reward",
+    "select_elites",
+    "gather_rollouts",
+    "feature_weights",
+    "mean_update",
+    "pepper_e_step",
+    "latent_moments",
+    "pepper_w_update",
+    "pepper_noise_update",
+    "pepper_marginal_log_likelihood",
+    "pepper_expected_log_likelihood",
+    "latent_column_variances",
+    "principal_axes",
+    "prune_latent_column",
+    "grow_latent_column",
+    "power_covariance_update",
+    "power_diagonal_update",
+    "power_full_update",
+    "power_joint_update",
+    "floor_covariance",
+    "gaussian_log_likelihood",
+    "effective_sample_size",
+    "reps_kl",
+    "reps_temperature",
+    "reps_weights",
+    "feature_credit",
+]

@@ -1,0 +1,191 @@
+"""PePPER's EM: the mean (3.16), the E-step (3.12, 3.13), W (3.20), D (3.31, 3.23), and the
+objectives they are stationary points of (3.8, 3.14-3.17)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .rewards import _total_weight
+
+__all__ = [
+    "feature_weights",
+    "mean_update",
+    "pepper_e_step",
+    "latent_moments",
+    "pepper_w_update",
+    "pepper_noise_update",
+    "gaussian_log_likelihood",
+    "pepper_marginal_log_likelihood",
+    "pepper_expected_log_likelihood",
+]
+
+
+def feature_weights(Q: Tensor, phi: Tensor) -> tuple[Tensor, Tensor]:
+    """``w = Q / |phi|^2`` (zero where ``Q = 0``) and ``|phi|^2 = trace(phi phi^T)``.
+
+    Args:
+        Q: ``(*B, N)``; phi: ``(*B, N, p)``.
+
+    Returns:
+        ``w``: ``(*B, N)``, ``phi_sq``: ``(*B, N)``.
+    """
+    phi_sq = (phi * phi).sum(-1)
+    if ((Q > 0) & (phi_sq <= 0)).any():
+        raise ValueError("a weighted sample has all-zero features (|phi|^2 = 0)")
+    w = torch.where(Q > 0, Q / torch.where(phi_sq > 0, phi_sq, torch.ones_like(phi_sq)), 0.0)
+    return w, phi_sq
+
+
+def mean_update(a: Tensor, phi: Tensor, Q: Tensor) -> Tensor:
+    """Basis-weighted mean, Eq. (3.16) (PePPER and PoWER alike; independent of W and D):
+
+    ``M' = [sum w a phi^T] [sum w phi phi^T]^-1``, ``w = Q / |phi|^2``.
+
+    It maximises ``sum Q log N(a; M phi, |phi|^2 Sigma)`` over ``M`` for any fixed ``Sigma``.
+
+    Args:
+        a: ``(*B, N, d)`` actions; phi: ``(*B, N, p)`` features; Q: ``(*B, N)`` weights >= 0.
+
+    Returns:
+        ``M'``: ``(*B, d, p)``.
+    """
+    _total_weight(Q)
+    w, _ = feature_weights(Q, phi)
+    wphi = w.unsqueeze(-1) * phi  # (*B, N, p)
+    A = a.transpose(-1, -2) @ wphi  # sum w a phi^T: (*B, d, p)
+    B = phi.transpose(-1, -2) @ wphi  # sum w phi phi^T: (*B, p, p), symmetric PSD
+    # M B = A  <=>  B M^T = A^T (B symmetric); a solve, never an inverse
+    return torch.linalg.solve(B, A.transpose(-1, -2)).transpose(-1, -2)
+
+
+def pepper_e_step(r: Tensor, W: Tensor, D: Tensor) -> tuple[Tensor, Tensor]:
+    """Posterior of the latent ``z = Z^T phi`` given a residual, Eqs. (3.12, 3.13), Alg. 2.
+
+    ``C = (I + W^T D^-1 W)^-1``, ``E[z] = C W^T D^-1 r``, ``E[z z^T] = |phi|^2 C + E[z] E[z]^T``.
+    (``C`` is ``sigma^2`` times Alg. 1's ``(sigma^2 I + W^T W)^-1``, so ``E[z z^T]`` carries no
+    extra ``sigma^2``.)
+
+    Args:
+        r: ``(*B, N, d)`` residuals ``a - M phi``.
+        W: ``(*B, d, n)``.
+        D: ``(*B, d)`` diagonal noise, or ``(*B, 1)`` for the isotropic ``sigma^2``.
+
+    Returns:
+        ``Ez``: ``(*B, N, n)`` and ``C``: ``(*B, n, n)`` (the posterior covariance is
+        ``|phi|^2 C``).
+    """
+    n = W.shape[-1]
+    Wd = W / D.unsqueeze(-1)  # D^-1 W: (*B, d, n)
+    eye = torch.eye(n, dtype=W.dtype, device=W.device)
+    P = eye + W.transpose(-1, -2) @ Wd  # C^-1 = I + W^T D^-1 W: (*B, n, n), SPD
+    L = torch.linalg.cholesky(P)
+    C = torch.cholesky_solve(eye.expand_as(P), L)  # (*B, n, n)
+    # E[z] = C W^T D^-1 r for every sample at once: solve P X = (D^-1 W)^T r^T
+    Ez = torch.cholesky_solve(Wd.transpose(-1, -2) @ r.transpose(-1, -2), L).transpose(-1, -2)
+    return Ez, C
+
+
+def latent_moments(r: Tensor, Ez: Tensor, C: Tensor, w: Tensor, phi_sq: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The weighted sufficient statistics the W and D updates share (3.20, 3.31).
+
+    Args:
+        r: ``(*B, N, d)`` residuals from the new mean; Ez: ``(*B, N, n)``; C: ``(*B, n, n)``;
+        w: ``(*B, N)`` = ``Q / |phi|^2``; phi_sq: ``(*B, N)``.
+
+    Returns:
+        ``S_rr = diag(sum w r r^T)`` ``(*B, d)``, ``S_rz = sum w r E[z]^T`` ``(*B, d, n)`` and
+        ``S_zz = sum w E[z z^T] = (sum w |phi|^2) C + sum w E[z] E[z]^T`` ``(*B, n, n)``.
+    """
+    wr = w.unsqueeze(-1) * r  # (*B, N, d)
+    S_rr = (wr * r).sum(-2)
+    S_rz = wr.transpose(-1, -2) @ Ez
+    S_zz = (w * phi_sq).sum(-1)[..., None, None] * C + (w.unsqueeze(-1) * Ez).transpose(-1, -2) @ Ez
+    return S_rr, S_rz, S_zz
+
+
+def pepper_w_update(S_rz: Tensor, S_zz: Tensor) -> Tensor:
+    """``W' = [sum w r E[z]^T] [sum w E[z z^T]]^-1``, Eq. (3.20), from :func:`latent_moments`.
+
+    Args:
+        S_rz: ``(*B, d, n)``; S_zz: ``(*B, n, n)`` (symmetric positive definite).
+
+    Returns:
+        ``W'``: ``(*B, d, n)``.
+    """
+    L = torch.linalg.cholesky(S_zz)
+    return torch.cholesky_solve(S_rz.transpose(-1, -2), L).transpose(-1, -2)
+
+
+def pepper_noise_update(
+    S_rr: Tensor, S_rz: Tensor, S_zz: Tensor, Q: Tensor, W_new: Tensor, *, isotropic: bool, floor: float
+) -> Tensor:
+    """Diagonal ``D'`` (3.31, Alg. 2) or isotropic ``sigma^2'`` (3.23, Alg. 1).
+
+    ``D' = diag[sum w (r r^T - 2 W' E[z] r^T + W' E[z z^T] W'^T)] / sum Q``; the isotropic
+    ``sigma^2' = trace[same sum] / (d sum Q)``. The denominator is the plain sum of ``Q`` over
+    the selected, unmasked samples. The result is floored at ``floor``.
+
+    Args:
+        S_rr, S_rz, S_zz: from :func:`latent_moments`; Q: ``(*B, N)``; W_new: ``(*B, d, n)``.
+
+    Returns:
+        ``(*B, d)``, or ``(*B, 1)`` when ``isotropic``.
+    """
+    cross = (W_new * S_rz).sum(-1)  # diag(W' sum w Ez r^T): (*B, d)
+    quad = ((W_new @ S_zz) * W_new).sum(-1)  # diag(W' S_zz W'^T): (*B, d)
+    diag = (S_rr - 2.0 * cross + quad) / _total_weight(Q).unsqueeze(-1)
+    if isotropic:
+        diag = diag.mean(-1, keepdim=True)  # trace / d
+    return diag.clamp_min(floor)
+
+
+def gaussian_log_likelihood(x: Tensor, cov: Tensor) -> Tensor:
+    """``log N(x; 0, cov)`` for ``x: (..., m)`` and ``cov: (..., m, m)`` (broadcasting)."""
+    L = torch.linalg.cholesky(cov)
+    sol = torch.linalg.solve_triangular(L, x.unsqueeze(-1), upper=False).squeeze(-1)
+    m = x.shape[-1]
+    logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+    return -0.5 * ((sol * sol).sum(-1) + logdet + m * torch.log(torch.tensor(2 * torch.pi, dtype=x.dtype)))
+
+
+def pepper_marginal_log_likelihood(
+    a: Tensor, phi: Tensor, Q: Tensor, M: Tensor, W: Tensor, D: Tensor
+) -> Tensor:
+    """``sum Q log N(a; M phi, |phi|^2 (W W^T + D))`` (3.8, 3.14-3.16), per learner ``(*B,)``.
+
+    The objective whose stationary point in ``M`` is :func:`mean_update`.
+    Samples with ``Q = 0`` drop out.
+    """
+    phi_sq = (phi * phi).sum(-1)  # (*B, N)
+    r = a - phi @ M.transpose(-1, -2)  # (*B, N, d)
+    cov0 = W @ W.transpose(-1, -2) + torch.diag_embed(D.expand(W.shape[:-1]))  # (*B, d, d)
+    safe = torch.where(Q > 0, phi_sq, torch.ones_like(phi_sq))
+    ll = gaussian_log_likelihood(r, safe[..., None, None] * cov0.unsqueeze(-3))
+    return (Q * torch.where(Q > 0, ll, torch.zeros_like(ll))).sum(-1)
+
+
+def pepper_expected_log_likelihood(
+    r: Tensor, phi: Tensor, Q: Tensor, Ez: Tensor, C: Tensor, W: Tensor, D: Tensor
+) -> Tensor:
+    """Expected complete-data bound ``sum Q E[log p(a | z)]`` (3.1, 3.17, 3.27), ``(*B,)``.
+
+    ``log p(a | z) = -d/2 log(2 pi |phi|^2) - 1/2 log det D
+    - (r - W z)^T D^-1 (r - W z) / (2 |phi|^2)`` with ``E[z] = Ez``,
+    ``E[z z^T] = |phi|^2 C + Ez Ez^T`` held fixed (the E-step statistics). The prior of ``z``
+    does not depend on ``W`` or ``D`` and is left out. Stationary at :func:`pepper_w_update`
+    and :func:`pepper_noise_update` (without floor).
+    """
+    d = r.shape[-1]
+    phi_sq = (phi * phi).sum(-1)
+    w, _ = feature_weights(Q, phi)
+    Dfull = D.expand(W.shape[:-1])  # (*B, d)
+    S_rr, S_rz, S_zz = latent_moments(r, Ez, C, w, phi_sq)
+    quad = (
+        (S_rr / Dfull).sum(-1)  # sum w r^T D^-1 r
+        - 2.0 * ((W * S_rz).sum(-1) / Dfull).sum(-1)  # sum w r^T D^-1 W Ez
+        + ((W.transpose(-1, -2) @ (W / Dfull.unsqueeze(-1))) * S_zz).sum((-1, -2))  # tr(W^T D^-1 W S_zz)
+    )
+    safe = torch.where(Q > 0, phi_sq, torch.ones_like(phi_sq))
+    const = (Q * (-0.5 * d) * torch.log(2 * torch.pi * safe)).sum(-1)
+    return const - 0.5 * Q.sum(-1) * torch.log(Dfull).sum(-1) - 0.5 * quad

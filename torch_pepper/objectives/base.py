@@ -1,0 +1,216 @@
+"""The part the EM losses share: key names, input checks, weights and elite selection
+(:meth:`_EMLoss.prepare`), and the memory of the batch ``em_step`` consumed."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.objectives import LossModule
+
+from .. import functional as F
+from ..policies import THETA_KEY
+from .weighting import make_weighting
+
+__all__ = ["EMBatch"]
+
+
+@dataclass
+class EMBatch:
+    """The selected rollouts of a batch, flattened to samples (``N = k T``).
+
+    ``a``: ``(*B, N, d)``; ``phi``: ``(*B, N, p)``; ``Q``: ``(*B, N)`` each sample's weight
+    (its reward-to-go under top-k, its REPS weight under REPS; 0 on masked steps);
+    ``rollout_weight``: ``(*B, k)`` each selected rollout's weight (PoWER's ``R_h`` in 2.17:
+    its total return ``Q_1`` under top-k -- in the safe power-of-two scale of
+    :func:`~torch_pepper.functional.reward_scale` -- its REPS weight under REPS);
+    ``theta``: ``(*B, k, d, p)`` or None; ``returns``: ``(*B, H)`` every rollout's total
+    return (after the reward transform; signed under REPS), for diagnostics.
+    """
+
+    a: Tensor
+    phi: Tensor
+    Q: Tensor
+    rollout_weight: Tensor
+    theta: Tensor | None
+    returns: Tensor
+
+    def same_content(self, other: EMBatch) -> bool:
+        """Whether ``other`` holds exactly the same samples and weights (a clone does)."""
+        if (self.theta is None) != (other.theta is None):
+            return False
+        pairs = [(self.a, other.a), (self.phi, other.phi), (self.Q, other.Q),
+                 (self.rollout_weight, other.rollout_weight)]
+        if self.theta is not None:
+            pairs.append((self.theta, other.theta))
+        return all(x.shape == y.shape and torch.equal(x, y) for x, y in pairs)
+
+
+def _check_finite(x: Tensor, key, what: str = "") -> None:
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{key!r} contains NaN or infinite values{what}: the rollout data is broken "
+                         "(check the environment and the policy that produced it)")
+
+
+class _EMLoss(LossModule):
+    """Shared part of the EM losses: key names, validation, weights and elite selection.
+
+    Args:
+        policy: the policy to update.
+        elites: ``k >= 1``, how many of the ``H`` rollouts (best total return) the update
+            uses; ``None`` = all.
+        temperature: if given (``> 0``), ``lambda`` of the exponential transform (2.13): the
+            rewards in the batch are signed (minus a cost) and become
+            ``exp(lambda (r - max r))``, in log space
+            (:func:`torch_pepper.functional.exp_reward`). ``None``: the rewards are already
+            improper probabilities (``>= 0``) and are used as they are.
+        variance_floor: lower bound (rad^2, ``>= 0``) of every exploration variance after an update.
+        weighting: ``"topk"`` (the thesis: the ``k`` best rollouts, weighted by their
+            reward-to-go ``Q_t``) or ``"reps"`` (episode-based REPS: every kept rollout
+            weighted by ``exp(R_h / eta)``, ``eta`` from the dual of ``KL <= epsilon``,
+            :func:`torch_pepper.functional.reps_temperature`; rewards may be signed).
+        epsilon: the REPS KL bound (only with ``weighting="reps"``).
+        credit: what REPS weighs (only with ``weighting="reps"``): ``"episode"`` (default):
+            every step of rollout ``h`` carries the weight of its return ``R_h``;
+            ``"features"`` (beyond the thesis, for tasks without dynamics, where the reward
+            at a step depends on that step's action alone): each step ``t`` is its own REPS
+            problem over the rollouts, with credit ``sum_s cos(phi_s, phi_t) r_s``
+            (:func:`~torch_pepper.functional.feature_credit`), its weights normalised to sum
+            1 at every step; a rollout's weight ``R_h`` (for diagnostics and PoWER's
+            covariances) is then the sum of its steps' weights.
+        The strings are turned into a :class:`~torch_pepper.objectives.weighting.RolloutWeighting`
+        once, here (:attr:`weighting`).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys the losses read; change them with ``loss.set_keys(...)``."""
+
+        features: NestedKey = "features"
+        action: NestedKey = "action"
+        reward: NestedKey = ("next", "reward")
+        done: NestedKey = ("next", "done")
+        theta: NestedKey = THETA_KEY
+        mask: NestedKey = "mask"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        policy,
+        *,
+        elites: int | None = None,
+        temperature: float | None = None,
+        variance_floor: float = 1e-6,
+        weighting: str = "topk",
+        epsilon: float = 1.0,
+        credit: str = "episode",
+    ) -> None:
+        super().__init__()
+        if elites is not None and (isinstance(elites, bool) or int(elites) != elites or elites < 1):
+            raise ValueError(f"elites k must be a whole number >= 1 (or None for all rollouts), got {elites!r}")
+        if temperature is not None and not (temperature > 0 and math.isfinite(temperature)):
+            raise ValueError(f"temperature (lambda of exp(lambda * reward)) must be a positive number, got {temperature}")
+        if not (variance_floor >= 0 and math.isfinite(variance_floor)):
+            raise ValueError(f"variance_floor must be a number >= 0 (rad^2), got {variance_floor}")
+        self.weighting = make_weighting(weighting, temperature=temperature, epsilon=epsilon, credit=credit)
+        self.policy = policy
+        self.elites = None if elites is None else int(elites)
+        self.temperature = temperature
+        self.variance_floor = float(variance_floor)
+        self._reference: tuple[EMBatch, tuple[Tensor, ...]] | None = None  # (consumed batch, E-step parameters)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:  # no value estimator in EM
+        pass
+
+    @property
+    def _nb(self) -> int:
+        return len(self.policy.batch_shape)
+
+    def _require(self, td: TensorDictBase, key) -> Tensor:
+        if key not in td.keys(include_nested=True):
+            raise KeyError(f"the rollout batch has no {key!r} entry: EM needs 'features', 'action' and "
+                           "('next', 'reward') for every step (see the loss's tensor_keys / set_keys)")
+        return td.get(key)
+
+    def prepare(self, td: TensorDictBase) -> EMBatch:
+        """Validate a rollout batch ``[*B, H, T]`` and select its ``k`` best rollouts."""
+        keys, pol, nb = self.tensor_keys, self.policy, self._nb
+        if td.batch_dims != nb + 2 or tuple(td.batch_size[:nb]) != tuple(pol.batch_shape):
+            raise ValueError(
+                f"rollout batch has batch size {tuple(td.batch_size)}; expected "
+                f"[*B, H, T] with *B = the policy's batch shape {tuple(pol.batch_shape)}"
+            )
+        H, T = td.batch_size[nb], td.batch_size[nb + 1]
+        a, phi = self._require(td, keys.action), self._require(td, keys.features)
+        if a.shape[-1] != pol.action_dim or a.dim() != nb + 3:
+            raise ValueError(f"action has shape {tuple(a.shape)}; expected [*B, H, T, d={pol.action_dim}]")
+        if phi.shape[-1] != pol.feature_dim or phi.dim() != nb + 3:
+            raise ValueError(f"features have shape {tuple(phi.shape)}; expected [*B, H, T, p={pol.feature_dim}]")
+        r = self._require(td, keys.reward)
+        if r.numel() != td.numel():
+            raise ValueError(f"reward must hold one value per step [*B, H, T, 1]; got {tuple(r.shape)}")
+        r = r.reshape(td.batch_size).to(a.dtype)
+        done = td.get(keys.done, None)
+        mask = torch.ones_like(r, dtype=torch.bool) if done is None else F.valid_mask(done.reshape(r.shape))
+        if keys.mask in td.keys(True):
+            mask = mask & td.get(keys.mask).reshape(r.shape)
+        valid = mask.unsqueeze(-1)  # steps after an episode's end are padding and may hold anything
+        _check_finite(torch.where(valid, a, torch.zeros_like(a)), keys.action)
+        _check_finite(torch.where(valid, phi, torch.zeros_like(phi)), keys.features)
+        theta = td.get(keys.theta, None)
+        if theta is not None:
+            if tuple(theta.shape) != (*td.batch_size, pol.action_dim, pol.feature_dim):
+                raise ValueError(f"{keys.theta!r} has shape {tuple(theta.shape)}; expected "
+                                 f"[*B, H, T, d={pol.action_dim}, p={pol.feature_dim}]")
+            theta = theta[..., 0, :, :].to(a.dtype)  # held for the episode: its first step's
+            _check_finite(theta, keys.theta)
+        k = H if self.elites is None else self.elites
+        if k > H:
+            raise ValueError(f"elites k={k} is more than the {H} rollouts in the batch: "
+                             "lower elites, or collect more rollouts per batch")
+        w = self.weighting(r, phi, mask, k, nb)
+        pick = lambda x: F.gather_rollouts(x, w.idx, nb)  # noqa: E731
+        flat = lambda x: x.reshape(*x.shape[:nb], k * T, *x.shape[nb + 2 :])  # noqa: E731
+        return EMBatch(a=flat(pick(a)), phi=flat(pick(phi)), Q=flat(w.Q), rollout_weight=w.rollout_weight,
+                       theta=None if theta is None else pick(theta), returns=w.returns)
+
+    def _exploration(self, batch: EMBatch, M_ref: Tensor) -> Tensor:
+        """``e_h = Theta_h - M_ref`` of the selected rollouts, ``(*B, k, d, p)``."""
+        if batch.theta is None:
+            raise KeyError(f"the rollout batch has no {self.tensor_keys.theta!r} entry: this update needs "
+                           "each rollout's exploration (wrap the env with torch_pepper.envs.episodic_exploration)")
+        return batch.theta - M_ref.unsqueeze(-3)
+
+    def _check_update(self, **new: Tensor | None) -> None:
+        """Refuse to write non-finite values (the parameters stay as they were)."""
+        for name, x in new.items():
+            if x is not None and not torch.isfinite(x).all():
+                raise RuntimeError(f"the EM update gave non-finite values for {name}; the parameters "
+                                   "were left unchanged (check the rewards' scale and the variance floor)")
+
+    def _diagnostics(self, batch: EMBatch) -> dict[str, Tensor]:
+        return {
+            "ess": F.effective_sample_size(batch.rollout_weight).detach(),
+            "return_mean": batch.returns.mean(-1).detach(),
+            "exploration_variance": self.exploration_variance().detach(),
+        }
+
+    def _remember(self, batch: EMBatch, params: tuple[Tensor, ...]) -> None:
+        self._reference = (batch, tuple(x.detach().clone() for x in params))
+
+    def _reference_for(self, batch: EMBatch) -> tuple[Tensor, ...] | None:
+        """The parameters that drew ``batch`` if ``em_step`` already consumed a batch with the
+        same content (the batch itself or a copy of it), else None."""
+        if self._reference is not None and self._reference[0].same_content(batch):
+            return self._reference[1]
+        return None
+
+    def exploration_variance(self) -> Tensor:
+        """Mean variance per parameter of the current exploration, ``(*B,)``."""
+        raise NotImplementedError

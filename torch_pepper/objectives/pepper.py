@@ -1,0 +1,123 @@
+"""PePPER's EM loss (Alg. 1 and 2): ``em_step`` is the whole update in about 20 lines."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+
+from .. import functional as F
+from ..policies import PePPERPolicy
+from .base import _EMLoss
+
+__all__ = ["PePPERLoss"]
+
+
+class PePPERLoss(_EMLoss):
+    """PePPER's EM (Alg. 1 with ``noise="isotropic"``, Alg. 2 with ``"diagonal"``).
+
+    ``em_step(td)``: M (3.16) first, then the E-step (3.12, 3.13), then W (3.20), then D
+    (3.31) or ``sigma^2`` (3.23). The E-step's mean (``estep``): ``"new-mean"`` (default)
+    takes it at the point the exploration is measured from (the centre below: ``M'`` for
+    the default ``c = 0``); ``"old-mean"`` at ``M_old``, the order of the thesis's
+    pseudo-code.
+
+    ``exploration_centre=c`` (beyond the thesis; 0, the thesis's, by default) measures the
+    exploration for W and D (and, with ``estep="new-mean"``, the E-step) from
+    ``(1 - c) M' + c M_old``: with ``c = 1`` from the mean the rollouts were drawn around, as
+    PoWER and CMA-ES's rank-mu update do, so a consistent mean shift widens the exploration
+    along it instead of shrinking it. With ``latent_dim="auto"`` on the policy, its
+    :attr:`~torch_pepper.PePPERPolicy.latent_adapter` prunes or grows a column after each
+    update (``generator`` draws a regrown column's signs).
+
+    ``forward(td)``: ``loss_em`` = minus [the weighted marginal log-likelihood
+    ``sum Q log N(a; M phi, |phi|^2 (W W^T + D))`` in M, plus the expected complete-data bound
+    in W and D with the E-step statistics held fixed] (per learner, summed over learners).
+    The E-step statistics are those of the parameters that drew the batch: the policy's
+    current ones, or, once ``em_step`` has consumed a batch with the same content (the batch
+    or a copy of it), the ones it started from -- so that the gradient of ``loss_em``
+    vanishes at ``em_step``'s result.
+
+    Input: a TensorDict ``[*B, H, T]`` with ``"features"``, ``"action"``,
+    ``("next", "reward")``, ``("next", "done")``.
+
+    >>> from torch_pepper import PePPERPolicy
+    >>> pol = PePPERPolicy(action_dim=3, feature_dim=2, latent_dim=1)
+    >>> loss = PePPERLoss(pol, elites=4)
+    >>> td = TensorDict({"features": torch.rand(8, 5, 2), "action": torch.randn(8, 5, 3),
+    ...                  ("next", "reward"): torch.rand(8, 5, 1)}, batch_size=[8, 5])
+    >>> sorted(loss.em_step(td).keys())
+    ['ess', 'exploration_variance', 'return_mean']
+    """
+
+    policy: PePPERPolicy
+
+    def __init__(
+        self,
+        policy: PePPERPolicy,
+        *,
+        estep: str = "new-mean",
+        exploration_centre: float = 0.0,
+        generator: torch.Generator | None = None,
+        **kwargs,
+    ) -> None:
+        super().__init__(policy, **kwargs)
+        if estep not in ("new-mean", "old-mean"):
+            raise ValueError(f"estep must be 'new-mean' or 'old-mean', got {estep!r}")
+        if not 0.0 <= exploration_centre <= 1.0:
+            raise ValueError(f"exploration_centre (the old mean's share) must be in [0, 1], got {exploration_centre}")
+        self.estep, self.exploration_centre = estep, float(exploration_centre)
+        self._estep_at_old_mean = estep == "old-mean"
+        self.generator = generator
+
+    def exploration_variance(self) -> Tensor:
+        pol = self.policy
+        return ((pol.W * pol.W).sum(-1) + pol.noise_diag).mean(-1)
+
+    @torch.no_grad()
+    def em_step(self, td: TensorDictBase) -> TensorDict:
+        """One closed-form EM update, written into the policy. Returns diagnostics ``[*B]``.
+
+        Nothing is written when it raises: every value is computed and checked first.
+        """
+        pol, batch = self.policy, self.prepare(td)
+        a, phi, Q = batch.a, batch.phi, batch.Q
+        M_old, W_old, D_old = pol.M.detach(), pol.W.detach(), pol.D.detach()
+        M = F.mean_update(a, phi, Q)  # (3.16)
+        c = self.exploration_centre
+        centre = M if c == 0 else (1 - c) * M + c * M_old  # where W and D measure exploration from
+        M_e = M_old if self._estep_at_old_mean else centre  # the E-step's mean
+        Ez, C = F.pepper_e_step(a - phi @ M_e.transpose(-1, -2), W_old, D_old)  # (3.12, 3.13)
+        r = a - phi @ centre.transpose(-1, -2)
+        w, phi_sq = F.feature_weights(Q, phi)
+        S_rr, S_rz, S_zz = F.latent_moments(r, Ez, C, w, phi_sq)
+        W = F.pepper_w_update(S_rz, S_zz)  # (3.20)
+        D = F.pepper_noise_update(
+            S_rr, S_rz, S_zz, Q, W, isotropic=pol.isotropic, floor=self.variance_floor
+        )  # (3.31) / (3.23)
+        self._check_update(M=M, W=W, D=D)
+        self._remember(batch, (M_e, W_old, D_old, centre))
+        pol.M.copy_(M)
+        pol.W.copy_(W)
+        pol.D.copy_(D)
+        diagnostics = self._diagnostics(batch)
+        if pol.latent_adapter is not None:  # latent_dim="auto": prune or grow one column
+            W, D = pol.latent_adapter(pol.W.detach(), pol.D.detach(), self.generator)
+            pol.W.copy_(W)
+            pol.D.copy_(D)
+        return TensorDict(diagnostics, batch_size=pol.batch_shape)
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        pol, batch = self.policy, self.prepare(td)
+        a, phi, Q = batch.a, batch.phi, batch.Q
+        ref = self._reference_for(batch)
+        if ref is None:  # the batch is new: its E-step is at the current parameters
+            ref = (pol.M.detach(), pol.W.detach(), pol.D.detach(), pol.M.detach())
+        M_e, W_e, D_e, centre = ref
+        Ez, C = F.pepper_e_step(a - phi @ M_e.transpose(-1, -2), W_e, D_e)
+        marginal = F.pepper_marginal_log_likelihood(a, phi, Q, pol.M, W_e, D_e)
+        r = a - phi @ centre.transpose(-1, -2)
+        bound = F.pepper_expected_log_likelihood(r, phi, Q, Ez, C, pol.W, pol.D)
+        out = {"loss_em": -(marginal + bound).sum()}
+        out.update(self._diagnostics(batch))
+        return TensorDict(out, batch_size=[])
