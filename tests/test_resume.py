@@ -11,7 +11,7 @@ import time
 import pytest
 import torch
 
-from torch_pepper.runner import RunConfig, run_task
+from torch_pepper.runner import IterationHook, RunConfig, run_task
 from torch_pepper.storage import atomic_write_json, load_checkpoint
 from torch_pepper.tasks.arm import make_task
 
@@ -30,7 +30,7 @@ def config():
                      elites=4, latent_dim=2, init_variance=0.01, checkpoint_every=0.0)
 
 
-class Interrupt:
+class Interrupt(IterationHook):
     def __init__(self, algo, at):
         self.algo, self.at = algo, at
 
@@ -82,16 +82,60 @@ def test_killed_command_resumes_to_the_uninterrupted_result(tmp_path):
     assert strip_seconds(cut) == strip_seconds(full)
 
 
+def test_cmaes_resume_is_exact_at_the_arms_size(tmp_path):
+    """26 joints x 19 features = 494 dims: from 300 dims on pycma's step-size rule (TPA) draws
+    from numpy's global generator in every tell, beside the sampler's draws."""
+    cfg = RunConfig(algos=["cmaes"], trials=2, iterations=6, rollouts=8, elites=4, latent_dim=2,
+                    init_variance=0.01, checkpoint_every=0.0)
+    full = run_task(make_task(), cfg, tmp_path / "full", progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        run_task(make_task(on_iteration=Interrupt("cmaes", 5)), cfg, tmp_path / "cut", progress=False)
+    assert load_checkpoint(tmp_path / "cut")["current"]["iteration"] == 4
+    resumed = run_task(make_task(), cfg, tmp_path / "cut", progress=False, resume=True)
+    assert strip_seconds(resumed) == strip_seconds(full)
+
+
+def test_cmaes_state_keeps_pycma_on_numpys_global_generator():
+    import numpy as np
+
+    from torch_pepper.search import CMAESSearch
+
+    env = make_task().env
+    a = CMAESSearch(torch.zeros(2, 26, 19), init_variance=0.01, rollouts=6, elites=3, seed=0)
+    for _ in range(5):
+        a.tell(env.episode(a.ask()))
+    saved = _saved(a.state_dict())
+    asked, means = [], []
+    for _ in range(3):
+        asked.append(a.ask())
+        a.tell(env.episode(asked[-1]))
+        means.append(a.mean)
+    np.random.seed(123)  # the generator moves on before the resume
+    b = CMAESSearch(torch.zeros(2, 26, 19), init_variance=0.01, rollouts=6, elites=3, seed=7)
+    b.load_state_dict(torch.load(saved, weights_only=False))
+    glob = np.random.randn.__self__
+    assert all(es.sm.randn.__self__ is glob and es.opts["randn"].__self__ is glob for es in b.es)
+    for theta, mean in zip(asked, means):  # the same draws and updates as the original
+        assert torch.equal(b.ask(), theta)
+        b.tell(env.episode(theta))
+        assert torch.equal(b.mean, mean)
+
+
+def _saved(state):
+    import io
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    buf.seek(0)
+    return buf
+
+
 def test_atomic_write_keeps_the_old_file_when_interrupted(tmp_path):
     path = tmp_path / "results.json"
     atomic_write_json(path, {"a": 1})
 
-    class Boom:
-        def __float__(self):
-            raise RuntimeError("interrupted while writing")
-
-    with pytest.raises(TypeError):
-        atomic_write_json(path, {"a": Boom()})
+    with pytest.raises(TypeError):  # json.dump fails half-way: an object it cannot write
+        atomic_write_json(path, {"a": 2, "b": object()})
     assert json.loads(path.read_text()) == {"a": 1}
     assert list(tmp_path.iterdir()) == [path]
 

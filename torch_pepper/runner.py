@@ -1,7 +1,13 @@
-"""Runs algorithms on a task, trials batched, and writes ``results.json`` (DESIGN schema)."""
+"""Runs algorithms on a task, trials batched, and writes ``results.json`` (DESIGN schema).
+
+:func:`run_task` is the loop of a whole run (every algorithm, checkpoints, resume, a broken
+run's record); :func:`run_algorithm` the ask/evaluate/tell loop of one algorithm.
+"""
 
 from __future__ import annotations
 
+import json
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -12,10 +18,32 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-from .search import episode_returns, make_search
-from .storage import atomic_save, atomic_write_json, load_checkpoint
+from .names import ALGORITHMS
+from .search import ALGORITHMS as REGISTRY
+from .search import Search, episode_returns, make_search
+from .storage import atomic_save, atomic_write_json, load_checkpoint, remove_temporaries
 
-__all__ = ["Task", "RunConfig", "run_algorithm", "run_task"]
+__all__ = ["IterationHook", "Task", "RunConfig", "evaluate_mean", "run_algorithm", "run_task"]
+
+
+class IterationHook:
+    """``Task.on_iteration``: called after every update as ``hook(algo, iteration, search, td)``
+    (``td``: that iteration's rollouts ``[*B, H, T]``), e.g. to keep what the figures show.
+
+    Its :meth:`state_dict` is checkpointed with the run, after every algorithm and within
+    one, and :meth:`load_state_dict` restores it on every resume (also of a run whose
+    algorithms all finished), so a task can always draw its figures from it once
+    :func:`run_task` returns. A hook that keeps nothing needs only ``__call__``.
+    """
+
+    def __call__(self, algo: str, iteration: int, search: Search, td: TensorDictBase) -> None:
+        pass
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass
 
 
 @dataclass
@@ -23,7 +51,7 @@ class Task:
     """What the runner needs of a task.
 
     Attributes:
-        name: ``"arm"``, ``"bukin"``, ...
+        name: ``"arm"``, ``"bukin"``, ... (``results.json``'s ``"task"``).
         env: has ``episode(theta: (*B, H, d, p)) -> TensorDict [*B, H, T]``.
         action_dim, feature_dim: ``d``, ``p``.
         metrics: maps the mean policy's episode (``[*B, 1, T]``) and the search to per-trial
@@ -31,11 +59,12 @@ class Task:
         mean0: optional ``(trials, generator) -> (trials, d, p)`` initial means.
         temperature: ``lambda`` of the exponential reward transform, None if the rewards
             are already >= 0.
-        on_iteration: optional ``(algo, iteration, search, td) -> None`` hook (figures).
+        on_iteration: optional :class:`IterationHook` (anything with its three methods).
         dtype: of the search's tensors.
-        credit: ``pepper-adaptive``'s REPS credit, ``"episode"`` or ``"features"`` (only for
+        credit: how an algorithm whose registry entry declares ``credit`` (``pepper-adaptive``'s
+            REPS) credits the steps of a rollout: ``"episode"``, or ``"features"`` (only for
             tasks where a step's reward depends on that step's action alone), see
-            :func:`~torch_pepper.search.make_search`.
+            :class:`~torch_pepper.search.SearchSettings`.
     """
 
     name: str
@@ -45,14 +74,34 @@ class Task:
     metrics: Callable[[TensorDictBase, Any], dict[str, Tensor]] = lambda td, search: {}
     mean0: Callable[[int, torch.Generator], Tensor] | None = None
     temperature: float | None = None
-    on_iteration: Callable | None = None
+    on_iteration: IterationHook | None = None
     dtype: torch.dtype = torch.float32
     credit: str = "episode"
+
+    def __post_init__(self) -> None:
+        hook = self.on_iteration
+        if hook is not None and not all(callable(getattr(hook, m, None)) for m in ("__call__", "state_dict", "load_state_dict")):
+            raise TypeError(
+                f"Task.on_iteration must be callable and have state_dict() and load_state_dict() "
+                f"(subclass torch_pepper.runner.IterationHook), got {hook!r}"
+            )
+
+
+def _whole(name: str, value, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ValueError(f"RunConfig.{name} must be a whole number >= {low}, got {value!r}")
+
+
+def _number(name: str, value, *, positive: bool) -> None:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or (value <= 0 if positive else value < 0):
+        raise ValueError(f"RunConfig.{name} must be a finite number {'> 0' if positive else '>= 0'}, got {value!r}")
 
 
 @dataclass
 class RunConfig:
-    """The shared settings of one run (DESIGN's command-line options)."""
+    """The shared settings of one run (DESIGN's command-line options), checked when made:
+    a setting that makes no sense is a ``ValueError`` that names it."""
 
     algos: Sequence[str]
     trials: int
@@ -68,6 +117,34 @@ class RunConfig:
     checkpoint_every: float = 2.0  # seconds between checkpoints; 0 = after every iteration
     extra: dict = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        algos = list(self.algos)
+        if not algos:
+            raise ValueError(f"RunConfig.algos is empty: name at least one of {', '.join(ALGORITHMS)}")
+        unknown = [a for a in algos if a not in ALGORITHMS]
+        if unknown:
+            raise ValueError(f"RunConfig.algos: unknown algorithm(s) {unknown}; choose from {', '.join(ALGORITHMS)}")
+        if len(set(algos)) < len(algos):
+            raise ValueError(f"RunConfig.algos names an algorithm twice: {algos}")
+        _whole("trials", self.trials, 1)
+        _whole("iterations", self.iterations, 0)
+        _whole("rollouts", self.rollouts, 1)
+        _whole("elites", self.elites, 1)
+        if self.elites > self.rollouts:
+            raise ValueError(f"RunConfig.elites ({self.elites}) must be at most rollouts ({self.rollouts})")
+        if self.latent_dim != "auto":
+            _whole("latent_dim", self.latent_dim, 1)
+        _number("init_variance", self.init_variance, positive=True)
+        # a floor of 0 lets a variance collapse to exactly 0, and the next update then fails
+        _number("variance_floor", self.variance_floor, positive=True)
+        _number("checkpoint_every", self.checkpoint_every, positive=False)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"RunConfig.seed must be a whole number, got {self.seed!r}")
+        try:
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as exc:
+            raise ValueError(f"RunConfig.device {self.device!r} is not a torch device (e.g. 'cpu', 'cuda:0')") from exc
+
 
 def _stats(x: Tensor) -> tuple[float, float]:
     x = x.double()
@@ -75,7 +152,7 @@ def _stats(x: Tensor) -> tuple[float, float]:
     return float(x.mean()), float(std)
 
 
-def evaluate_mean(task: Task, search) -> dict[str, Tensor]:
+def evaluate_mean(task: Task, search: Search) -> dict[str, Tensor]:
     """The mean policy's return and task metrics, per trial ``(*B,)``."""
     td = task.env.episode(search.mean.unsqueeze(-3))  # one rollout per learner: [*B, 1, T]
     out = {"return": episode_returns(td)[..., 0]}
@@ -109,7 +186,8 @@ def run_algorithm(
     """All trials of one algorithm as one batched program; returns its results entry.
 
     ``checkpoint(state)`` is called after every iteration with everything needed to go on
-    (search state, RNG states, history); ``resume`` is such a state to continue from.
+    (search state, RNG states, history); ``resume`` is such a state to continue from. The
+    task's hook is the caller's to checkpoint (:func:`run_task` does).
     """
     from tqdm.auto import tqdm
 
@@ -135,15 +213,13 @@ def run_algorithm(
     )
     hook = task.on_iteration
     history: dict[str, list[float]] = {}
-    latent: list[int] = []
+    latent: list[float] = []
     done, spent = 0, 0.0
     if resume is not None:
         search.load_state_dict(resume["search"])
         _set_rng_state(resume["rng"])
         history, latent = resume["history"], resume["latent"]
         done, spent = resume["iteration"], resume["seconds"]
-        if hook is not None and hasattr(hook, "load_state_dict"):
-            hook.load_state_dict(resume["hook"])
     start = time.perf_counter() - spent
 
     def record(it: int) -> dict[str, Tensor]:
@@ -154,8 +230,9 @@ def run_algorithm(
             history.setdefault(f"{k}_std", []).append(sd)
             if logger is not None:
                 logger.log_scalar(f"{algo}/{k}_mean", mu, step=it)
-        if hasattr(search, "policy") and hasattr(search.policy, "active_latent_dims"):
-            latent.append(float(search.policy.active_latent_dims.double().mean()))  # mean over trials
+        dims = search.latent_dims
+        if dims is not None:
+            latent.append(float(dims.double().mean()))  # mean over trials
         return {k: v.double().cpu().tolist() for k, v in m.items()}
 
     def save(it: int, final: dict) -> None:
@@ -164,7 +241,6 @@ def run_algorithm(
                 "algo": algo, "iteration": it, "search": search.state_dict(), "rng": _rng_state(),
                 "history": history, "latent": latent, "final": final,
                 "seconds": time.perf_counter() - start,
-                "hook": hook.state_dict() if hook is not None and hasattr(hook, "state_dict") else None,
             })
 
     if resume is not None:
@@ -189,8 +265,8 @@ def run_algorithm(
     entry["seconds"] = time.perf_counter() - start
     if latent:
         entry["latent_dim"] = latent
-    if algo == "pepper-adaptive":
-        entry["credit"] = task.credit  # its REPS credit is the task's, not in the config
+    if REGISTRY[algo].credit:
+        entry["credit"] = task.credit  # its credit is the task's, not in the config
     return entry
 
 
@@ -198,6 +274,15 @@ def _config_dict(cfg: RunConfig) -> dict:
     d = asdict(cfg)
     d["algos"] = list(d["algos"])
     return d
+
+
+def _holds_finished_run(path: Path) -> bool:
+    """Whether ``path`` is a ``results.json`` of a run that ended without an error."""
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(record, dict) and isinstance(record.get("algorithms"), dict) and "error" not in record
 
 
 def run_task(
@@ -210,31 +295,54 @@ def run_task(
     after_each: Callable[[dict], None] | None = None,
     resume: bool = False,
 ) -> dict[str, Any]:
-    """Run every algorithm of ``cfg``; write ``out/results.json`` after each one.
+    """Run every algorithm of ``cfg``; write ``out/results.json`` after each one and at the end.
 
-    A checkpoint (``out/checkpoint.pt``: results so far, the running algorithm's search and
-    RNG states) is written atomically after an iteration once ``cfg.checkpoint_every``
-    seconds, and at least ten times the last checkpoint's own duration, have passed since the
-    last one (``checkpoint_every=0``: after every iteration), and at the end of every
-    algorithm. ``resume=True`` continues from it; the run then ends with the results of an
-    uninterrupted run with the same seed (``seconds`` aside). If an algorithm raises,
-    ``results.json`` keeps the finished algorithms and the running one's iterations so far
-    under ``"partial": true``, with the error under ``"error"``, before the error propagates.
+    A checkpoint (``out/checkpoint.pt``: the task's name, the configuration, the results so
+    far, the running algorithm's search and RNG states, and the task hook's state) is written
+    atomically after an iteration once ``cfg.checkpoint_every`` seconds, and at least ten
+    times the last checkpoint's own duration, have passed since the last one
+    (``checkpoint_every=0``: after every iteration), and at the end of every algorithm.
+
+    ``resume=True`` continues from it, after refusing another task's checkpoint or another
+    configuration and removing the temporary files an interrupted write left; it restores
+    the hook's state, and ends with the results of an uninterrupted run with the same seed
+    (``seconds`` aside), rewriting ``results.json`` even if every algorithm had finished.
+
+    If an algorithm raises, ``results.json`` keeps the finished algorithms and the running
+    one's iterations so far under ``"partial": true``, with the error under ``"error"``,
+    before the error propagates -- unless ``results.json`` holds the record of an earlier,
+    finished run that this run has not replaced yet: that record is kept.
     """
     out = Path(out)
     run_config = _config_dict(cfg)
+    hook = task.on_iteration
     state = load_checkpoint(out) if resume else None
-    if state is not None and state["config"] != run_config:
-        raise ValueError(
-            f"the checkpoint in {out} was made with another configuration:\n{state['config']}\n"
-            f"vs now\n{run_config}\nresume with the same options (or a new --out)"
-        )
+    if state is not None:
+        if state.get("task") != task.name:
+            raise ValueError(
+                f"the checkpoint in {out} is of the {state.get('task')!r} task, not {task.name!r}: "
+                f"resume it as its own task (nothing was written)"
+            )
+        if state["config"] != run_config:
+            raise ValueError(
+                f"the checkpoint in {out} was made with another configuration:\n{state['config']}\n"
+                f"vs now\n{run_config}\nresume with the same settings, or start a new run in another folder"
+            )
+        remove_temporaries(out)
+        if hook is not None and state.get("hook") is not None:
+            hook.load_state_dict(state["hook"])
     config = dict(run_config)  # results.json's: the task's extras next to the shared settings
     config.update(config.pop("extra"))
     results: dict[str, Any] = state["results"] if state is not None else {
         "task": task.name, "config": config, "algorithms": {}
     }
+    # a new run keeps an earlier finished run's record until it has results of its own
+    keep_earlier = [not resume and _holds_finished_run(out / "results.json")]
     last, cost, latest = [time.monotonic()], [0.0], [None]
+
+    def write_results() -> None:
+        atomic_write_json(out / "results.json", results)
+        keep_earlier[0] = False
 
     def save(current: dict | None, force: bool = False) -> None:
         latest[0] = current
@@ -244,7 +352,8 @@ def run_task(
         if not force and time.monotonic() - last[0] < wait:
             return
         t0 = time.monotonic()
-        payload = {"config": run_config, "results": results, "current": current}
+        payload = {"task": task.name, "config": run_config, "results": results, "current": current,
+                   "hook": None if hook is None else hook.state_dict()}
         atomic_save(lambda p: torch.save(payload, p), out / "checkpoint.pt")
         last[0] = time.monotonic()
         cost[0] = last[0] - t0
@@ -252,18 +361,21 @@ def run_task(
     for algo in cfg.algos:
         if algo in results["algorithms"]:
             continue  # finished before the interruption
-        partial = state["current"] if state is not None and state["current"] and state["current"]["algo"] == algo else None
+        current = state["current"] if state is not None else None
+        partial = current if current and current["algo"] == algo else None
         try:
             results["algorithms"][algo] = run_algorithm(
                 task, algo, cfg, progress=progress, logger=logger, resume=partial, checkpoint=save
             )
         except Exception as exc:  # keep what was learned: results.json says how far it got and why
-            _save_broken_run(out, results, latest[0], exc)
+            if not keep_earlier[0]:
+                _save_broken_run(out, results, latest[0], exc)
             raise
-        atomic_write_json(out / "results.json", results)
+        write_results()
         save(None, force=True)
         if after_each is not None:
             after_each(results)
+    write_results()  # also on the resume of a finished run: rebuilds a lost or damaged file
     return results
 
 

@@ -10,7 +10,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_save", "atomic_write_json", "load_checkpoint"]
+__all__ = ["TEMP_MARK", "atomic_save", "atomic_write_json", "load_checkpoint", "remove_temporaries"]
+
+#: Marks the name of a file being written by :func:`atomic_save`: ``<stem>.tmp-XXXXXXXX<suffix>``
+#: (the suffix kept, for writers that choose the format by it). A killed run leaves it behind.
+TEMP_MARK = ".tmp-"
 
 
 def _publish(tmp: str, path: Path) -> None:
@@ -22,10 +26,14 @@ def _publish(tmp: str, path: Path) -> None:
 
 
 def atomic_save(write: Callable[[str], None], path: Path) -> None:
-    """Call ``write(tmp_path)`` (e.g. ``fig.savefig``) and move the file into place."""
+    """Call ``write(tmp_path)`` (e.g. ``fig.savefig``) and move the file into place.
+
+    The temporary file lies beside ``path``, named with :data:`TEMP_MARK`; an exception
+    removes it, a killed process leaves it for :func:`remove_temporaries`.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=path.suffix)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem + TEMP_MARK, suffix=path.suffix)
     os.close(fd)
     try:
         write(tmp)
@@ -34,6 +42,15 @@ def atomic_save(write: Callable[[str], None], path: Path) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def remove_temporaries(folder: Path) -> list[Path]:
+    """Delete the temporary files that interrupted :func:`atomic_save` calls left directly in
+    ``folder`` (a killed run's half-written checkpoint, results or figures); returns them."""
+    left = sorted(p for p in Path(folder).glob(f"*{TEMP_MARK}*") if p.is_file())
+    for p in left:
+        p.unlink()
+    return left
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:

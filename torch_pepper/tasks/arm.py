@@ -14,7 +14,7 @@ import torch
 
 from ..envs.arm import ArmTrackingEnv
 from ..plotting import plot_arm, plot_curves, plot_latent_dims, plot_pairs, results_table
-from ..runner import Task, run_task
+from ..runner import IterationHook, Task, run_task
 from ..storage import atomic_save
 
 __all__ = ["make_task", "run"]
@@ -25,8 +25,9 @@ def metrics(td, search) -> dict[str, torch.Tensor]:
     return {"error": td["next", "distance"][..., 0, :, 0].mean(-1)}
 
 
-class FinalMeans:
-    """Keeps each algorithm's final means ``(*B, d, p)`` (for the Fig. 4.1 drawing)."""
+class FinalMeans(IterationHook):
+    """Keeps each algorithm's final means ``(*B, d, p)`` (for the Fig. 4.1 drawing;
+    checkpointed by the runner, so a resumed run draws the same figure)."""
 
     def __init__(self, iterations: int) -> None:
         self.iterations, self.means = iterations, {}
@@ -50,17 +51,13 @@ def make_task(*, device="cpu", num_joints: int = 26, on_iteration=None) -> Task:
                 on_iteration=on_iteration, credit="features")
 
 
-def make_logger(kind: str, out: Path):
-    """A torchrl logger (``csv``, ``tensorboard``, ``wandb``) writing under ``out``, or None."""
-    if kind in ("", "none"):
-        return None
-    from torchrl.record.loggers import get_logger
+def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -> dict:
+    """``torch-pepper arm``: results.json, curves.png, pairs.png, table.md, arm.png (and
+    latent_dim.png if a latent dim changed) in ``out``. The figures and the table are drawn
+    after each algorithm (to watch a long run) and all again at the end, also on a resume.
 
-    return get_logger(kind, logger_name=str(out), experiment_name="arm")
-
-
-def run(cfg, out, *, progress: bool = True, logger: str = "csv", resume: bool = False) -> dict:
-    """``torch-pepper arm``: results.json, curves.png, pairs.png, table.md, arm.png in ``out``."""
+    ``logger``: a torchrl logger of the per-iteration metrics (:mod:`torch_pepper.loggers`), or None.
+    """
     out = Path(out)
     finals = FinalMeans(cfg.iterations)
     task = make_task(device=cfg.device, on_iteration=finals)
@@ -72,8 +69,13 @@ def run(cfg, out, *, progress: bool = True, logger: str = "csv", resume: bool = 
         table = results_table(results)
         atomic_save(lambda p: Path(p).write_text(table), out / "table.md")
 
-    results = run_task(task, cfg, out, progress=progress, logger=make_logger(logger, out),
-                       after_each=figures, resume=resume)
+    def progress_figures(results: dict) -> None:  # the last algorithm's are drawn below
+        if len(results["algorithms"]) < len(cfg.algos):
+            figures(results)
+
+    results = run_task(task, cfg, out, progress=progress, logger=logger,
+                       after_each=progress_figures, resume=resume)
+    figures(results)
     lead = "pepper" if "pepper" in finals.means else next(iter(finals.means), None)
     if lead is not None:
         ret = torch.tensor(results["algorithms"][lead]["final"]["return"])

@@ -1,0 +1,139 @@
+"""CMA-ES from the ``cma`` package (pycma) in the same ask/tell form as the EM searches."""
+
+from __future__ import annotations
+
+import io
+import math
+import pickle
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+
+from .base import Search, episode_returns
+
+__all__ = ["CMAESSearch"]
+
+_NUMPY_GLOBAL = "numpy.random global RandomState"
+
+
+class _Pickler(pickle.Pickler):
+    """Pickles numpy's global RandomState as a reference, not as a copy of its state."""
+
+    def persistent_id(self, obj):
+        return _NUMPY_GLOBAL if obj is np.random.randn.__self__ else None
+
+
+class _Unpickler(pickle.Unpickler):
+    def persistent_load(self, pid):
+        if pid != _NUMPY_GLOBAL:
+            raise pickle.UnpicklingError(f"unknown reference {pid!r} in a CMA-ES state")
+        return np.random.randn.__self__
+
+
+class CMAESSearch(Search):
+    """CMA-ES from the ``cma`` package (pycma), one ``CMAEvolutionStrategy`` per learner.
+
+    It searches ``vec(Theta)`` (``d p`` dims) with ``x0 = vec(M0)``, ``sigma0 = sqrt(s0)``,
+    ``popsize = H``, ``CMA_mu = k`` and every stopping tolerance off, so it runs all
+    iterations; fitness = minus the rollout's return. Nothing of CMA-ES is re-implemented.
+
+    Args:
+        x0: ``(*B, d, p)`` initial means.
+        init_variance: ``s0`` per parameter (positive, finite).
+        rollouts: ``H`` (popsize). elites: ``k`` (``CMA_mu``).
+        seed: learner ``b`` uses seed ``seed + b`` (pycma seeds numpy's global generator
+            when it samples, so runs are repeatable only for a fixed seed).
+
+    Random numbers: pycma draws from numpy's global generator through two paths, the
+    ``randn`` its sampler and options hold (a bound method of the global ``RandomState``,
+    kept from construction) and direct ``np.random`` calls (from 300 dims on, its default
+    step-size rule TPA draws ``np.random.randint`` in every ``tell``). Both advance one
+    stream. :meth:`state_dict` pickles the strategies with the global generator as a
+    reference, plus its state: a plain pickle would give the unpickled samplers a private
+    copy of the generator, the two paths would then draw from two streams, and a resumed
+    run would leave the uninterrupted one at the first ``tell`` after the resume.
+
+    pycma's eigendecompositions run on numpy's BLAS: on a small, busy machine limit its
+    threads (``threadpoolctl.threadpool_limits(1)``, as the command line does).
+    """
+
+    def __init__(
+        self, x0: Tensor, *, init_variance: float, rollouts: int, elites: int, seed: int
+    ) -> None:
+        import cma
+
+        if not 1 <= elites <= rollouts:
+            raise ValueError(f"elites k={elites} must be between 1 and rollouts H={rollouts}")
+        if not (math.isfinite(init_variance) and init_variance > 0):
+            raise ValueError(
+                f"CMA-ES needs a positive finite initial variance s0 (its step size is sqrt(s0)), "
+                f"got {init_variance!r}"
+            )
+        self.shape = x0.shape
+        self.dtype, self.device = x0.dtype, x0.device
+        flat = x0.reshape(-1, x0.shape[-2] * x0.shape[-1]).double().cpu().numpy()
+        opts = {
+            "popsize": int(rollouts),
+            "CMA_mu": int(elites),
+            "verbose": -9,
+            "maxiter": float("inf"),
+            "maxfevals": float("inf"),
+            "tolfun": 0,
+            "tolfunhist": 0,
+            "tolfunrel": 0,
+            "tolx": 0,
+            "tolstagnation": float("inf"),
+            "tolflatfitness": float("inf"),
+            "tolconditioncov": float("inf"),
+            "tolupsigma": float("inf"),
+            "tolstdupsigma": float("inf"),  # cma's stdupsigma check, if present
+        }
+        known = cma.CMAOptions()
+        opts = {k: v for k, v in opts.items() if k in known}
+        self.rollouts = int(rollouts)
+        self.es = [
+            cma.CMAEvolutionStrategy(x, float(np.sqrt(init_variance)), dict(opts, seed=int(seed) + b))
+            for b, x in enumerate(flat)
+        ]
+        self._asked: list | None = None
+
+    def ask(self) -> Tensor:
+        self._asked = [np.asarray(es.ask()) for es in self.es]  # each (H, d p)
+        sols = torch.as_tensor(np.stack(self._asked), dtype=self.dtype, device=self.device)
+        return sols.reshape(*self.shape[:-2], self.rollouts, *self.shape[-2:])
+
+    def tell(self, td: TensorDictBase) -> None:
+        if self._asked is None:
+            raise RuntimeError("CMAESSearch.tell() without a matching ask()")
+        returns = episode_returns(td).reshape(len(self.es), self.rollouts).double().cpu().numpy()
+        if not np.isfinite(returns).all():
+            raise ValueError("returns contain NaN or infinite values: the rollout data is broken")
+        for es, sols, ret in zip(self.es, self._asked, returns):
+            es.tell(list(sols), list(-ret))
+        self._asked = None
+
+    @property
+    def mean(self) -> Tensor:
+        m = np.stack([es.mean for es in self.es])
+        return torch.as_tensor(m, dtype=self.dtype, device=self.device).reshape(self.shape)
+
+    @property
+    def principal_direction(self) -> Tensor | None:
+        """``(*B, d)``: the top eigenvector of each learner's covariance when ``p = 1`` (the
+        search space is then the action space), else None."""
+        if self.shape[-1] != 1:
+            return None
+        vecs = [torch.linalg.eigh(torch.as_tensor(es.sm.covariance_matrix)).eigenvectors[:, -1] for es in self.es]
+        return torch.stack(vecs).to(self.dtype).reshape(*self.shape[:-1])
+
+    def state_dict(self) -> dict:
+        buf = io.BytesIO()
+        _Pickler(buf, protocol=pickle.HIGHEST_PROTOCOL).dump(self.es)
+        return {"es": buf.getvalue(), "numpy_rng": np.random.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.es = _Unpickler(io.BytesIO(state["es"])).load()
+        np.random.set_state(state["numpy_rng"])
+        self._asked = None

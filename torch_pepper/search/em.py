@@ -1,0 +1,58 @@
+"""EM policy searches (PePPER, PoWER) in ask/tell form: a policy, its loss and a generator."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+
+from .base import Search
+
+__all__ = ["EMSearch", "PePPERSearch"]
+
+
+class EMSearch(Search):
+    """An EM policy search: a policy, its loss, and the generator that draws exploration.
+
+    Args:
+        policy: :class:`~torch_pepper.PePPERPolicy` or :class:`~torch_pepper.PoWERPolicy`.
+        loss: the matching :class:`~torch_pepper.PePPERLoss` / :class:`~torch_pepper.PoWERLoss`.
+        rollouts: ``H`` per iteration.
+        generator: draws the exploration.
+    """
+
+    def __init__(self, policy, loss, *, rollouts: int, generator: torch.Generator) -> None:
+        self.policy, self.loss, self.rollouts, self.generator = policy, loss, int(rollouts), generator
+
+    def ask(self) -> Tensor:
+        with torch.no_grad():
+            return self.policy.sample_theta(self.rollouts, self.generator)
+
+    def tell(self, td: TensorDictBase):
+        return self.loss.em_step(td)
+
+    @property
+    def mean(self) -> Tensor:
+        return self.policy.M.detach()
+
+    def state_dict(self) -> dict:
+        return {"policy": self.policy.state_dict(), "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.generator.set_state(state["generator"])
+
+
+class PePPERSearch(EMSearch):
+    """:class:`EMSearch` over a :class:`~torch_pepper.PePPERPolicy`: its exploration has a
+    latent subspace, spanned by the columns of ``W`` (``(*B, d, n)``)."""
+
+    @property
+    def latent_dims(self) -> Tensor:
+        """``(*B,)``: the non-zero columns of ``W`` per learner."""
+        return self.policy.active_latent_dims
+
+    @property
+    def principal_direction(self) -> Tensor:
+        """``(*B, d)``: ``W``'s first column."""
+        return self.policy.W.detach()[..., :, 0]

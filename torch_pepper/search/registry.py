@@ -1,0 +1,123 @@
+"""The algorithm registry: every name of the command line and ``results.json`` maps to one
+:class:`Algorithm` entry, its builder and what the runner needs to know of it. Adding an
+algorithm is one entry here (and its name in :mod:`torch_pepper.names`, which the command
+line reads without importing torch)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from functools import partial
+from types import MappingProxyType
+
+import torch
+
+from ..names import COMPARISON
+from ..objectives import PePPERLoss, PoWERLoss
+from ..policies import PePPERPolicy, PoWERPolicy
+from .base import Search, SearchSettings
+from .cmaes import CMAESSearch
+from .em import EMSearch, PePPERSearch
+
+__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ALGORITHMS", "COMPARISON", "Algorithm", "make_search"]
+
+#: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): the run's
+#: PePPER (its ``latent_dim``, diagonal noise) with REPS weighting of all rollouts under this
+#: KL bound (credited as the task says, :attr:`SearchSettings.credit`) and the exploration
+#: measured from halfway between the old and the new mean.
+ADAPTIVE_EPSILON = 1.0
+ADAPTIVE_CENTRE = 0.5
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """One algorithm of the registry.
+
+    Attributes:
+        name: its name on the command line and in ``results.json``.
+        build: ``SearchSettings -> Search``.
+        credit: True if its update credits the steps of a rollout as the task declares
+            (``Task.credit``); its ``results.json`` entry then records that credit, which is
+            not part of the run's configuration.
+    """
+
+    name: str
+    build: Callable[[SearchSettings], Search]
+    credit: bool = False
+
+
+def _policy_kwargs(s: SearchSettings) -> dict:
+    return dict(action_dim=s.action_dim, feature_dim=s.feature_dim, init_variance=s.init_variance,
+                batch_shape=s.batch_shape, dtype=s.dtype, device=s.device)
+
+
+def _generator(s: SearchSettings) -> torch.Generator:
+    return torch.Generator(device=s.device or "cpu").manual_seed(s.seed)
+
+
+def _start(search: EMSearch, s: SearchSettings) -> EMSearch:
+    with torch.no_grad():
+        search.policy.M.copy_(s.initial_mean())
+    return search
+
+
+def _pepper(s: SearchSettings, *, noise: str) -> Search:
+    """PePPER, top-k weighting (Alg. 1 ``"isotropic"``, Alg. 2 ``"diagonal"``)."""
+    g = _generator(s)
+    policy = PePPERPolicy(latent_dim=s.latent_dim, noise=noise, generator=g, **_policy_kwargs(s))
+    loss = PePPERLoss(policy, estep=s.estep, generator=g, elites=s.elites, temperature=s.temperature,
+                      variance_floor=s.variance_floor)
+    return _start(PePPERSearch(policy, loss, rollouts=s.rollouts, generator=g), s)
+
+
+def _pepper_adaptive(s: SearchSettings) -> Search:
+    """PePPER (diagonal) with REPS weighting (:data:`ADAPTIVE_EPSILON`, the task's credit) and
+    the exploration measured from :data:`ADAPTIVE_CENTRE`; ignores ``elites`` and
+    ``temperature``."""
+    g = _generator(s)
+    policy = PePPERPolicy(latent_dim=s.latent_dim, noise="diagonal", generator=g, **_policy_kwargs(s))
+    loss = PePPERLoss(policy, elites=None, weighting="reps", epsilon=ADAPTIVE_EPSILON, credit=s.credit,
+                      exploration_centre=ADAPTIVE_CENTRE, variance_floor=s.variance_floor, generator=g)
+    return _start(PePPERSearch(policy, loss, rollouts=s.rollouts, generator=g), s)
+
+
+def _power(s: SearchSettings, *, covariance: str) -> Search:
+    """PoWER with the given exploration covariance, top-k weighting."""
+    g = _generator(s)
+    policy = PoWERPolicy(covariance=covariance, **_policy_kwargs(s))
+    loss = PoWERLoss(policy, elites=s.elites, temperature=s.temperature, variance_floor=s.variance_floor)
+    return _start(EMSearch(policy, loss, rollouts=s.rollouts, generator=g), s)
+
+
+def _cmaes(s: SearchSettings) -> Search:
+    return CMAESSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, elites=s.elites,
+                       seed=s.seed)
+
+
+#: Every algorithm by name, in the order the command line lists them.
+ALGORITHMS: Mapping[str, Algorithm] = MappingProxyType({a.name: a for a in (
+    Algorithm("pepper", partial(_pepper, noise="diagonal")),
+    Algorithm("pepper-isotropic", partial(_pepper, noise="isotropic")),
+    Algorithm("power-static", partial(_power, covariance="static")),
+    Algorithm("power-diagonal", partial(_power, covariance="diagonal")),
+    Algorithm("power-full", partial(_power, covariance="full")),
+    Algorithm("power-joint", partial(_power, covariance="joint")),
+    Algorithm("cmaes", _cmaes),
+    Algorithm("pepper-adaptive", _pepper_adaptive, credit=True),
+)})
+
+
+def make_search(algo: str, **settings) -> Search:
+    """Build one of :data:`ALGORITHMS` with the shared settings (keywords of
+    :class:`SearchSettings`: ``action_dim``, ``feature_dim``, ``batch_shape``, ``rollouts``,
+    ``elites``, ``init_variance``, and optionally ``latent_dim``, ``temperature``,
+    ``variance_floor``, ``estep``, ``credit``, ``mean0``, ``seed``, ``dtype``, ``device``).
+
+    >>> s = make_search("pepper", action_dim=3, feature_dim=2, batch_shape=(4,), rollouts=6,
+    ...                 elites=3, init_variance=0.1, latent_dim=1)
+    >>> s.ask().shape, s.latent_dims.tolist()
+    (torch.Size([4, 6, 3, 2]), [1, 1, 1, 1])
+    """
+    if algo not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
+    return ALGORITHMS[algo].build(SearchSettings(**settings))
