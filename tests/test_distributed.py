@@ -48,7 +48,23 @@ def test_distributed_sync_collector_with_local_workers():
         assert torch.equal(theta, theta[..., :1, :, :].expand_as(theta))  # held for the episode
         assert (theta[0, ..., 0, :, :] - theta[1, ..., 0, :, :]).abs().amin(dim=(-1, -2)).min() > 0  # workers differ
         assert torch.allclose(td["action"], (theta @ td["features"].unsqueeze(-1)).squeeze(-1), atol=1e-6)
+    # the workers drew different exploration: no rollout of one equals any rollout of the other
+    first = batches[0]["exploration", "theta"][..., 0, :, :]  # (workers, learners, rollouts, d, p)
+    gap = (first[0].unsqueeze(-3) - first[1].unsqueeze(-4)).abs().amax(dim=(-1, -2))  # (2, 4, 4)
+    assert gap.min() > 1e-4
     # the two workers' episodes are more rollouts of the same learners: [learners, 8 rollouts, T]
     td = torch.cat([batches[0][0], batches[0][1]], dim=1)
     out = PePPERLoss(policy, elites=4).em_step(td)
-    assert torch.isfinite(policy.M).all() and out["ess"].shape == (2,)
+    assert out["ess"].shape == (2,)
+    # the same update on the same 8 rollouts played in this process through the vectorised episode
+    theta = td["exploration", "theta"][..., 0, :, :]  # (2, 8, d, p)
+    local = ArmTrackingEnv(num_joints=3, horizon=T, num_features=3, batch_size=(2, 8)).episode(theta)
+    assert torch.allclose(td["next", "reward"], local["next", "reward"], atol=1e-5)
+    reference = make_policy()
+    PePPERLoss(reference, elites=4).em_step(local)
+    for (name, p), (_, q) in zip(policy.named_parameters(), reference.named_parameters()):
+        assert torch.allclose(p, q, atol=1e-4), name
+    # ... and one worker's rollouts alone give another update: the concatenation matters
+    alone = make_policy()
+    PePPERLoss(alone, elites=4).em_step(batches[0][0])
+    assert not torch.allclose(alone.M, policy.M, atol=1e-3)

@@ -56,7 +56,9 @@ def grads_at_em_result(policy, loss, td):
 
 
 @pytest.mark.parametrize("noise", ["diagonal", "isotropic"])
-@pytest.mark.parametrize("estep,centre", [("new-mean", 0.0), ("old-mean", 0.0), ("new-mean", 0.5), ("new-mean", 1.0)])
+@pytest.mark.parametrize(
+    "estep,centre", [("new-mean", 0.0), ("old-mean", 0.0), ("new-mean", 0.5), ("old-mean", 0.5), ("new-mean", 1.0)]
+)
 def test_pepper_loss_gradient_vanishes_at_em_step(noise, estep, centre):
     pol = pepper(noise, B=(2,))
     td = rollout_batch(pol)
@@ -77,6 +79,45 @@ def test_power_loss_gradient_vanishes_at_em_step(cov):
     loss = PoWERLoss(pol, elites=8, variance_floor=0.0)
     for name, (g, value) in grads_at_em_result(pol, loss, td).items():
         assert g.abs().max() / (1.0 + value.abs().max()) < 1e-8, name
+
+
+@pytest.mark.parametrize("make", [lambda: pepper(), lambda: power("diagonal"), lambda: power("joint")])
+def test_loss_of_a_copy_of_the_consumed_batch_equals_the_loss_of_the_batch(make):
+    """The consumed batch is recognised by its content: a clone gets the same E-step statistics."""
+    pol = make()
+    td = rollout_batch(pol)
+    Loss = PePPERLoss if isinstance(pol, PePPERPolicy) else PoWERLoss
+    loss = Loss(pol, elites=6)
+    fresh = loss(td)["loss_em"]
+    loss.em_step(td)
+    same, copy = loss(td)["loss_em"], loss(td.clone())["loss_em"]
+    assert torch.equal(same, copy)
+    other = td.clone()
+    other["action"] = other["action"] + 0.01  # different content: a new batch, E-step at the current parameters
+    assert not torch.equal(loss(other)["loss_em"], same)
+    assert not torch.equal(fresh, same)
+
+
+@pytest.mark.parametrize("centre", [0.0, 0.5])
+def test_estep_order_is_honoured_at_every_exploration_centre(centre):
+    """"new-mean": the E-step at the centre (1 - c) M' + c M_old; "old-mean": at M_old."""
+    results = {}
+    for estep in ("new-mean", "old-mean"):
+        pol = pepper(B=(2,))
+        td = rollout_batch(pol)
+        M_old, W_old, D_old = pol.M.detach().clone(), pol.W.detach().clone(), pol.D.detach().clone()
+        loss = PePPERLoss(pol, elites=7, estep=estep, exploration_centre=centre)
+        batch = loss.prepare(td)
+        loss.em_step(td)
+        M = F.mean_update(batch.a, batch.phi, batch.Q)
+        mid = (1 - centre) * M + centre * M_old
+        M_e = mid if estep == "new-mean" else M_old
+        Ez, C = F.pepper_e_step(batch.a - batch.phi @ M_e.transpose(-1, -2), W_old, D_old)
+        w, phi_sq = F.feature_weights(batch.Q, batch.phi)
+        _, S_rz, S_zz = F.latent_moments(batch.a - batch.phi @ mid.transpose(-1, -2), Ez, C, w, phi_sq)
+        assert torch.allclose(pol.W, F.pepper_w_update(S_rz, S_zz), atol=1e-12)
+        results[estep] = pol.W.detach().clone()
+    assert (results["new-mean"] - results["old-mean"]).abs().max() > 1e-3
 
 
 def test_mean_update_is_stationary_for_any_covariance():

@@ -50,9 +50,23 @@ class EMBatch:
         return all(x.shape == y.shape and torch.equal(x, y) for x, y in pairs)
 
 
-def _check_finite(x: Tensor, key, what: str = "") -> None:
-    if not torch.isfinite(x).all():
-        raise ValueError(f"{key!r} contains NaN or infinite values{what}: the rollout data is broken "
+def _all_finite(x: Tensor) -> bool:
+    """``isfinite(x).all()``, fast: a finite sum has no NaN or inf in it (either would
+    propagate); only when the sum is not finite (which a mere overflow also gives) are the
+    extremes looked at. (``torch.isfinite`` builds a full bool tensor: ~10x slower here.)"""
+    if x.numel() == 0 or bool(torch.isfinite(x.sum())):
+        return True
+    lo, hi = torch.aminmax(x)
+    return bool(torch.isfinite(lo) & torch.isfinite(hi))
+
+
+def _check_finite(x: Tensor, key, valid: Tensor | None = None) -> None:
+    """Raise a ``ValueError`` naming ``key`` unless ``x`` is finite on the ``valid`` steps
+    (``x``: ``(*S, m)``, ``valid``: ``(*S,)`` bool; all steps if None)."""
+    if valid is not None and not bool(valid.all()):
+        x = x[valid]  # steps after an episode's end are padding and may hold anything
+    if not _all_finite(x):
+        raise ValueError(f"{key!r} contains NaN or infinite values: the rollout data is broken "
                          "(check the environment and the policy that produced it)")
 
 
@@ -160,9 +174,8 @@ class _EMLoss(LossModule):
         mask = torch.ones_like(r, dtype=torch.bool) if done is None else F.valid_mask(done.reshape(r.shape))
         if keys.mask in td.keys(True):
             mask = mask & td.get(keys.mask).reshape(r.shape)
-        valid = mask.unsqueeze(-1)  # steps after an episode's end are padding and may hold anything
-        _check_finite(torch.where(valid, a, torch.zeros_like(a)), keys.action)
-        _check_finite(torch.where(valid, phi, torch.zeros_like(phi)), keys.features)
+        _check_finite(a, keys.action, mask)
+        _check_finite(phi, keys.features, mask)
         theta = td.get(keys.theta, None)
         if theta is not None:
             if tuple(theta.shape) != (*td.batch_size, pol.action_dim, pol.feature_dim):
