@@ -50,3 +50,20 @@ def test_bukin_auto_latent_dim_falls_to_one_on_the_ridge(tmp_path):
     assert statistics.mean(dims[50:]) <= 1.5  # mostly one direction once on the ridge
     assert statistics.median(e["final"]["f"]) <= 1.0
     assert (tmp_path / "latent_dim.png").stat().st_size > 5_000
+
+
+def test_each_search_says_its_principal_direction(tmp_path):
+    """PePPER: W's first column; CMA-ES: its covariance's top eigenvector; PoWER: none."""
+    from torch_pepper.runner import RunConfig, run_task
+    from torch_pepper.tasks.bukin import Fig410Recorder, make_task
+
+    recorder = Fig410Recorder(trial=0, elites=5)
+    cfg = RunConfig(algos=["pepper", "cmaes", "power-diagonal"], trials=3, iterations=3, rollouts=20, elites=5,
+                    latent_dim=1, init_variance=4.0, variance_floor=1e-12)
+    algos = run_task(make_task(recorder), cfg, tmp_path, progress=False)["algorithms"]
+    assert "angle_deg" in algos["pepper"]["final"] and "angle_deg" in algos["cmaes"]["final"]
+    assert "angle_deg" not in algos["power-diagonal"]["final"]
+    assert all(0.0 <= a <= 90.0 for a in algos["cmaes"]["final"]["angle_deg"])
+    unit = recorder.frames["cmaes"][3]["direction"]
+    assert abs(unit[0] ** 2 + unit[1] ** 2 - 1.0) < 1e-9  # an eigenvector
+    assert recorder.frames["power-diagonal"][3]["direction"] is None
