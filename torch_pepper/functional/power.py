@@ -17,31 +17,44 @@ __all__ = [
 
 
 def floor_covariance(S: Tensor, floor: float) -> Tensor:
-    """``S + f I`` with ``f = max(floor, m eps max_i S_ii)``: a floor that survives rounding.
+    """``S + f I`` with ``f = floor``, raised where the dtype needs it: a floor that survives rounding.
 
     ``S``: ``(..., m, m)`` symmetric PSD (a sample covariance; rank-deficient when fewer
     samples than ``m`` carry weight). An absolute ``floor`` alone vanishes once the entries
     of ``S`` are so large that it is below their rounding error (float32 at ``s0 = 1e4``:
-    ``1e4 + 1e-6 == 1e4``) and ``S`` turns indefinite. ``m eps max_i S_ii`` (``eps`` the
-    dtype's machine epsilon; ``max_i S_ii <= lambda_max``) is the size of that rounding
-    error, the scale below which a Cholesky factorisation cannot tell an eigenvalue from 0.
-    Where the absolute floor is the larger one (every run with moderate variances), the
-    result is bit for bit ``S + floor I``.
+    ``1e4 + 1e-6 == 1e4``), and ``S + floor I`` is then not positive definite in the dtype.
+    For exactly those matrices (a Cholesky factorisation of ``S + floor I`` fails) ``f`` is
+    raised to ``m eps trace(S)`` (``eps`` the dtype's machine epsilon: the scale of that
+    rounding error) and doubled until the factorisation succeeds. Every other matrix -- all
+    of them in a run with moderate variances -- gets bit for bit ``S + floor I``.
 
     Returns:
         ``(..., m, m)``.
 
-    >>> S = torch.diag(torch.tensor([1e4, 0.0]))
-    >>> floor_covariance(S, 1e-6)[1, 1] > 0  # 1e-6 alone would be lost beside 1e4 in float32
-    tensor(True)
-    >>> floor_covariance(torch.zeros(2, 2), 1e-6)[0, 0].item() == torch.tensor(1e-6).item()
+    >>> S = torch.full((2, 2), 1e4)  # rank 1
+    >>> bool(torch.linalg.cholesky_ex(S + 1e-6 * torch.eye(2)).info == 0)  # 1e-6 is lost
+    False
+    >>> bool(torch.linalg.cholesky_ex(floor_covariance(S, 1e-6)).info == 0)
+    True
+    >>> torch.equal(floor_covariance(S * 1e-8, 1e-6), S * 1e-8 + 1e-6 * torch.eye(2))  # enough
     True
     """
     m = S.shape[-1]
     eye = torch.eye(m, dtype=S.dtype, device=S.device)
-    top = torch.diagonal(S, dim1=-2, dim2=-1).amax(-1)[..., None, None]  # (..., 1, 1)
-    f = torch.clamp_min(m * torch.finfo(S.dtype).eps * top, floor)
-    return S + f * eye
+    f = torch.full(S.shape[:-2], floor, dtype=S.dtype, device=S.device)
+    out = S + f[..., None, None] * eye
+    bad = torch.linalg.cholesky_ex(out).info != 0  # (...,)
+    if not bad.any():
+        return out
+    scale = m * torch.finfo(S.dtype).eps * torch.diagonal(S, dim1=-2, dim2=-1).abs().sum(-1)
+    f = torch.where(bad, torch.maximum(f, scale), f)
+    for _ in range(64):  # doublings: far more than any finite S needs
+        out = S + f[..., None, None] * eye
+        bad = torch.linalg.cholesky_ex(out).info != 0
+        if not bad.any():
+            break
+        f = torch.where(bad, 2 * f, f)
+    return out
 
 
 def power_diagonal_update(e: Tensor, R: Tensor, *, floor: float) -> Tensor:
