@@ -206,12 +206,6 @@ def test_nonsensical_configurations_are_refused_by_name(setting, value):
         small_config(**{setting: value})
 
 
-def test_a_refused_configuration_writes_nothing(tmp_path):
-    with pytest.raises(ValueError, match="trials"):
-        run_task(arm_task.make_task(num_joints=5), small_config(trials=0), tmp_path / "a", progress=False)
-    assert not (tmp_path / "a").exists()
-
-
 @pytest.mark.parametrize("s0", [0.0, -1.0, math.nan, math.inf])
 def test_cmaes_refuses_a_non_positive_initial_variance(s0):
     with pytest.raises(ValueError, match="initial variance"):
@@ -223,3 +217,11 @@ def test_cmaes_refuses_a_non_positive_initial_variance(s0):
 def test_a_hook_without_state_is_refused():
     with pytest.raises(TypeError, match="state_dict"):
         Task(name="t", env=None, action_dim=1, feature_dim=1, on_iteration=lambda *a: None)
+
+
+def test_a_setting_changed_after_the_config_was_made_is_checked_when_the_run_starts(tmp_path):
+    cfg = small_config()
+    cfg.trials = 0
+    with pytest.raises(ValueError, match="RunConfig.trials"):
+        run_task(arm_task.make_task(num_joints=5), cfg, tmp_path / "a", progress=False)
+    assert not (tmp_path / "a").exists()

@@ -100,8 +100,8 @@ def _number(name: str, value, *, positive: bool) -> None:
 
 @dataclass
 class RunConfig:
-    """The shared settings of one run (DESIGN's command-line options), checked when made:
-    a setting that makes no sense is a ``ValueError`` that names it."""
+    """The shared settings of one run (DESIGN's command-line options), checked when made and
+    again when a run starts (:meth:`check`)."""
 
     algos: Sequence[str]
     trials: int
@@ -118,6 +118,10 @@ class RunConfig:
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.check()
+
+    def check(self) -> None:
+        """Raise a ``ValueError`` naming the first setting that makes no sense."""
         algos = list(self.algos)
         if not algos:
             raise ValueError(f"RunConfig.algos is empty: name at least one of {', '.join(ALGORITHMS)}")
@@ -313,6 +317,7 @@ def run_task(
     before the error propagates -- unless ``results.json`` holds the record of an earlier,
     finished run that this run has not replaced yet: that record is kept.
     """
+    cfg.check()
     out = Path(out)
     run_config = _config_dict(cfg)
     hook = task.on_iteration
