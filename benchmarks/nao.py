@@ -5,13 +5,15 @@
 Each "iteration" is one ``episode`` call on ``rollouts`` parameter draws
 ``theta ~ N(0, s0)`` (s0 in rad^2 per entry), the cost of one PePPER iteration's sampling
 (the EM update itself is negligible). Worker start-up is excluded (done once per run).
-Goal: <= 5 s per iteration with 2 workers on a 2-core machine. The same draws are used for
-every configuration, and the results are checked to be bit-identical.
+The same draws are used for every configuration, and the results are checked to be
+bit-identical. The workers are :class:`~torch_pepper.envs.nao.NaoRolloutPool`'s own
+processes, each running whole episodes.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -37,6 +39,7 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    print(f"{args.rollouts} rollouts per iteration, {os.cpu_count()} CPU cores")
     g = torch.Generator().manual_seed(args.seed)
     thetas = [torch.randn(args.rollouts, 26, 2, generator=g) * args.init_variance**0.5
               for _ in range(args.repeats)]
@@ -63,8 +66,7 @@ def main(argv=None) -> None:
         print(f"{workers} worker(s): {med:6.2f} s/iteration  (runs {', '.join(f'{t:.2f}' for t in runs)}; "
               f"start-up {t_start:.1f} s; one mean-policy episode {t_mean:.2f} s; "
               f"bit-identical to in-process: {same})")
-    print(f"speed-up of 2 workers over 1: {medians[1] / medians[2]:.2f}x; "
-          f"goal <= 5 s/iteration: {'met' if medians[2] <= 5.0 else 'NOT met'}")
+    print(f"speed-up of 2 workers over 1: {medians[1] / medians[2]:.2f}x")
 
 
 if __name__ == "__main__":

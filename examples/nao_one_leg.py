@@ -18,8 +18,11 @@ from dataclasses import dataclass
 import torch
 
 from torch_pepper import PePPERLoss, PePPERPolicy
-from torch_pepper.envs.nao import NUM_FEATURES, NaoOneLegEnv, NaoRolloutPool
-from torch_pepper.tasks.nao import INIT_VARIANCE, LATENT_DIM, VARIANCE_FLOOR
+from torch_pepper.envs.nao import NUM_FEATURES, NaoOneLegEnv, NaoRolloutPool, succeeded
+from torch_pepper.plotting.nao import save_pose_grid
+from torch_pepper.tasks import TASKS
+
+DEFAULTS = TASKS["nao"].defaults  # the documented choices of torch-pepper nao
 
 
 @dataclass
@@ -30,11 +33,11 @@ class Args:
     """H, rollouts per iteration"""
     elites: int = 5
     """k, the best rollouts each update uses"""
-    latent_dim: int = LATENT_DIM
+    latent_dim: int = DEFAULTS["latent_dim"]
     """n, PePPER's latent dims"""
-    init_variance: float = INIT_VARIANCE
+    init_variance: float = DEFAULTS["init_variance"]
     """s0 (rad^2 per parameter), half in W, half in D"""
-    variance_floor: float = VARIANCE_FLOOR
+    variance_floor: float = DEFAULTS["variance_floor"]
     """lower bound of D after an update (rad^2)"""
     workers: int = 2
     """pybullet worker processes (1: simulate in this process)"""
@@ -78,7 +81,7 @@ def main() -> None:
         foot = mean["next", "left_foot_height"][-1].item()
         held = mean["next", "held_seconds"][-1].item()
         fell = bool(mean["next", "fallen"].any())
-        ok = foot >= 0.03 and held >= 1.0 and not fell
+        ok = succeeded(foot, held, fell)  # sole >= 3 cm, held >= 1 s, no fall
         print(f"iteration {it:2d}  {time.perf_counter() - start:6.1f} s  "
               f"rollouts fell {td['next', 'fallen'].any(-2).float().mean().item():4.0%}  "
               f"exploration {info['exploration_variance'].item():.2e} rad^2  | mean policy: "
@@ -87,8 +90,6 @@ def main() -> None:
 
     if isinstance(env, NaoRolloutPool):
         env.close()
-    from torch_pepper.envs.nao import save_pose_grid
-
     image = evaluator.render_pose(theta=policy.M.detach())
     print("final pose:", save_pose_grid("nao_one_leg.png", [image], [f"after {args.iterations} iterations"]))
 

@@ -1,13 +1,17 @@
-"""NAO one-leg env: URDF, standing, scripted lift, specs, determinism, worker pool, render."""
+"""NAO one-leg env: URDF, standing, scripted lift, specs, determinism, settings, worker pool,
+render, the banner-free pybullet import."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import pickle
 import signal
-import time
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
-import pybullet as p
 import pytest
 import torch
 
@@ -17,15 +21,19 @@ from torch_pepper.envs.nao import (
     NUM_STEPS,
     NaoOneLegEnv,
     NaoRolloutPool,
-    NaoSim,
+    NaoSimSettings,
+    actions_from_theta,
+    import_pybullet,
     nao_features,
-    save_pose_grid,
     scripted_lift_actions,
     scripted_lift_theta,
 )
-from torch_pepper.envs.nao_urdf import load_facts, nao_urdf, temporary_urdf
+from torch_pepper.envs.nao.reward import sole_heights
+from torch_pepper.envs.nao.urdf import load_facts, nao_urdf, temporary_urdf
+from torch_pepper.plotting.nao import save_pose_grid
 
 torch.set_num_threads(1)
+p = import_pybullet()
 
 
 @pytest.fixture(scope="module")
@@ -70,16 +78,16 @@ def test_stands_in_standing_posture_for_two_seconds(env1):
     k = {"physicsClientId": sim.cid}
     p.restoreState(sim.stand_state, **k)
     sim._command(sim.stand)
-    assert abs(sim.left_foot_height()) < 2e-3 and abs(sim._sole_height(sim.r_foot)) < 2e-3
+    assert abs(sim.left_foot_height()) < 2e-3 and abs(sim.sole_heights("r")[0]) < 2e-3
     heights = []
-    for i in range(round(2.0 / sim.time_step)):
+    for i in range(round(2.0 / sim.settings.time_step)):
         p.stepSimulation(**k)
         heights.append(sim.torso_pose()[0][2])
         if i % 24 == 0:
             assert sim._check() == (False, False)
     heights = np.array(heights)
     assert heights.max() - heights.min() < 0.01
-    assert 0.30 < heights.mean() < 0.34  # NOTES: 0.320 m
+    assert 0.30 < heights.mean() < 0.34  # measured: 0.320 m
     assert sim.head_height() > 0.45
 
 
@@ -105,7 +113,8 @@ def test_scripted_weight_shift_and_lift_balances():
     assert _ret(td)[0] > 10 * _ret(td)[1]
     acts = scripted_lift_actions()
     assert acts.shape == (NUM_STEPS, 26)
-    torch.testing.assert_close(td["action"][0], acts)
+    assert torch.equal(td["action"][0], acts)  # one theta -> actions routine
+    torch.testing.assert_close(acts, nao_features()(torch.arange(1, NUM_STEPS + 1)) @ scripted_lift_theta().T)
     env.close()
 
 
@@ -182,11 +191,15 @@ def test_blowup_ends_episode_as_fall(env1):
     assert env1.episode(torch.zeros(1, 26, 2))["next", "reward"][0, -1].item() > 0.5  # recovered
 
 
-def test_worker_pool_bit_identical_and_dead_worker_named():
+def test_worker_pool_bit_identical_settings_travel_and_dead_worker_named(env1, capfd):
+    """The pool equals the in-process env bit for bit with the same (non-default) settings,
+    which reach the workers; a smaller call reuses the workers; a dead worker is named; the
+    workers (which share this process's stdout and stderr) print no pybullet banner."""
+    settings = NaoSimSettings(reward_scale=0.02, step_seconds=0.3)
     torch.manual_seed(1)
     theta = torch.randn(3, 26, 2) * 0.1  # 3 robots over 2 workers: one padded slot
-    single = NaoOneLegEnv([3]).episode(theta)
-    with NaoRolloutPool(workers=2) as pool:
+    single = NaoOneLegEnv([3], settings=settings).episode(theta)
+    with NaoRolloutPool(workers=2, settings=settings) as pool:
         par = pool.episode(theta)
         assert par.batch_size == single.batch_size
         for key in single.keys(True, True):
@@ -195,18 +208,71 @@ def test_worker_pool_bit_identical_and_dead_worker_named():
         assert len(pids) == 2 and all(pid != os.getpid() for pid in pids)
         # a smaller call (the mean policies' evaluation) reuses the workers: idle padded slots;
         # equal to the episode alone in a fresh env bit for bit, to the same episode run after
-        # another one in the same client to ~1e-7 m, 1e-5 relative in the reward (pybullet keeps some solver state across
-        # restoreState)
+        # another one in the same client to ~1e-7 m, 1e-5 relative in the reward (pybullet keeps
+        # some solver state across restoreState)
         small = pool.episode(theta[1:2])
         assert pool.worker_pids == pids
-        alone = NaoOneLegEnv([1]).episode(theta[1:2])
+        alone = NaoOneLegEnv([1], settings=settings).episode(theta[1:2])
         for key in single.keys(True, True):
             assert torch.equal(alone[key], small[key]), key
             torch.testing.assert_close(single[1:2][key], small[key], atol=1e-6, rtol=1e-4)
+        # the settings did reach the workers: the default simulator gives another episode
+        default = env1.episode(theta[1:2])
+        assert not torch.equal(default["next", "reward"], small["next", "reward"])
         os.kill(pids[1], signal.SIGKILL)
-        time.sleep(0.3)
-        with pytest.raises(RuntimeError, match=rf"worker 1 \(pid {pids[1]}"):
+        pool.worker_processes[1].join(5)
+        with pytest.raises(RuntimeError, match=rf"NaoRolloutPool worker 1 \(pid {pids[1]}, exit code -9\) died while "
+                                               r"idle between calls \(found dead before simulating episode 2 of 3\)"):
             pool.episode(theta)
+        assert pool.worker_pids == []  # stopped; the next call starts fresh workers
+    captured = capfd.readouterr()
+    assert "pybullet build time" not in captured.out + captured.err
+
+
+def test_settings_are_frozen_validated_and_picklable():
+    s = NaoSimSettings(hold_seconds=3, solver_iterations=50.0)
+    assert isinstance(s.hold_seconds, float) and isinstance(s.solver_iterations, int)
+    assert (s.n_move, s.n_hold, s.episode_steps) == (96, 720, 5 * 96 + 720)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.reward_scale = 1.0
+    assert pickle.loads(pickle.dumps(s)) == s and s != NaoSimSettings()
+    assert len(dataclasses.fields(NaoSimSettings)) == 16
+    for bad, match in (({"hold_seconds": 1.0}, "hold_seconds"), ({"reward_scale": 0.0}, "reward_scale"),
+                       ({"time_step": float("nan")}, "time_step"), ({"check_every": "x"}, "check_every")):
+        with pytest.raises(ValueError, match=match):
+            NaoSimSettings(**bad)
+    with pytest.raises(ValueError, match="NaoSimSettings"):
+        NaoOneLegEnv([1], settings={"hold_seconds": 2.0})
+
+
+def test_actions_from_theta_is_theta_times_features():
+    theta = torch.randn(2, 3, 26, 2, dtype=torch.float64)
+    phi = nao_features()(torch.arange(1, NUM_STEPS + 1)).double()  # (T, p)
+    expected = torch.stack([theta @ phi[t] for t in range(NUM_STEPS)], dim=-2)  # a_t = theta phi_t
+    torch.testing.assert_close(actions_from_theta(theta), expected, rtol=1e-12, atol=1e-12)
+
+
+_BANNER_SCRIPT = textwrap.dedent("""
+    import sys
+    import torch_pepper.envs, torch_pepper.envs.nao, torch_pepper.tasks.nao
+    assert "pybullet" not in sys.modules, "imported at import time"
+    from torch_pepper.envs.nao import NaoSim
+    NaoSim().close()
+    assert "pybullet" in sys.modules
+    print("built")
+""")
+
+
+def test_pybullet_imported_late_and_without_banner(tmp_path):
+    """Importing the NAO modules does not import pybullet; building a simulator does, and
+    prints no build-time banner (stdout and stderr are pipes here, so C's buffered output
+    would show at exit). The pool's workers are checked in the pool test."""
+    script = tmp_path / "banner.py"
+    script.write_text(_BANNER_SCRIPT)
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout == "built\n"
+    assert "pybullet build time" not in res.stderr
 
 
 def test_render_pose_and_grid(env1, tmp_path):
@@ -228,14 +294,21 @@ def test_idle_slot_simulates_nothing(env1):
     assert el.done and obs["reward"] == 0.0 and not obs["fallen"] and el.state_id is None
 
 
-def test_sole_heights_agree(env1):
+def test_sole_heights_routine(env1):
+    """The one sole-height routine: exact on a flat and a tilted sole; the sim's standing soles are flat."""
+    corners = np.array([[sx * 0.08, sy * 0.045, -0.045] for sx in (-1, 1) for sy in (-1, 1)])
+    centre = np.array([0.0, 0.0, -0.045])
+    assert sole_heights(0.145, np.array([0.0, 0.0, 1.0]), corners, centre) == pytest.approx((0.1, 0.1, 0.1))
+    a = 0.3  # rotated about the link's y axis: z row = (-sin a, 0, cos a)
+    low, mid, top = sole_heights(0.2, np.array([-np.sin(a), 0.0, np.cos(a)]), corners, centre)
+    assert low == pytest.approx(0.2 - 0.08 * np.sin(a) - 0.045 * np.cos(a))
+    assert top == pytest.approx(0.2 + 0.08 * np.sin(a) - 0.045 * np.cos(a))
+    assert mid == pytest.approx(0.2 - 0.045 * np.cos(a))
     sim = env1.sim
     p.restoreState(sim.stand_state, physicsClientId=sim.cid)
-    low, centre, top = sim.left_sole_heights()
-    assert low == pytest.approx(sim.left_foot_height()) and centre == pytest.approx(sim.left_sole_centre_height())
-    assert low <= centre <= top < low + 0.01  # standing: the sole is flat
+    for side in ("l", "r"):
+        low, mid, top = sim.sole_heights(side)
+        assert low <= mid <= top < low + 0.01 and abs(low) < 2e-3  # standing: flat on the ground
+    assert sim.left_foot_height() == sim.sole_heights("l")[0]
 
 
-def test_sim_rejects_short_hold():
-    with pytest.raises(ValueError, match="hold_seconds"):
-        NaoSim(hold_seconds=1.0)

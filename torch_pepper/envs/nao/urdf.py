@@ -19,8 +19,8 @@ the sole frame in the ankle link and the env computes sole points from the ankle
 No ``<mimic>`` is written (pybullet ignores it): the env commands RHipYawPitch equal to
 LHipYawPitch.
 
-Public: :func:`load_facts`, :func:`nao_urdf`, :func:`write_nao_urdf`,
-:func:`standing_posture`, :data:`JOINT_NAMES`, :data:`FOOT_SIZE`, :data:`SOLE_OFFSET`.
+Public: :func:`load_facts`, :func:`nao_urdf`, :func:`temporary_urdf`, :func:`standing_posture`,
+:func:`foot_box_center`, :data:`JOINT_NAMES`, :data:`FOOT_SIZE`, :data:`SOLE_OFFSET`.
 """
 
 from __future__ import annotations
@@ -44,7 +44,6 @@ __all__ = [
     "nao_urdf",
     "standing_posture",
     "temporary_urdf",
-    "write_nao_urdf",
 ]
 
 MASS_FLOOR = 0.005
@@ -204,14 +203,6 @@ def nao_urdf(facts: dict | None = None) -> str:
         )
     out.append("</robot>")
     return "\n".join(out) + "\n"
-
-
-def write_nao_urdf(path: str | os.PathLike, facts: dict | None = None) -> str:
-    """Write :func:`nao_urdf` to ``path``; returns the path as a string."""
-    path = os.fspath(path)
-    with open(path, "w") as fh:
-        fh.write(nao_urdf(facts))
-    return path
 
 
 @contextlib.contextmanager
