@@ -44,7 +44,7 @@ class SeededEnvFactory:
 
 
 def __getattr__(name: str):
-    if name == "NaoOneLegEnv":  # pybullet is imported only when the NAO env is asked for
+    if name == "NaoOneLegEnv":  # the NAO package is imported when asked for (pybullet: when a simulator is built)
         from .nao import NaoOneLegEnv
 
         return NaoOneLegEnv

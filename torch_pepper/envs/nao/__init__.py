@@ -102,7 +102,8 @@ from .model import (
 from .pool import NaoRolloutPool
 from .reward import LIFT_HEIGHT, SUCCESS_SECONDS, succeeded
 from .settings import NaoSimSettings
-from .sim import NaoSim, import_pybullet
+from .loader import import_pybullet
+from .sim import NaoSim
 
 __all__ = [
     "IGNORED_ACTION_DIM",

@@ -1,7 +1,7 @@
 """The NAO's physics: one pybullet DIRECT client, its standing state, movement steps, measurements.
 
-pybullet is imported by :func:`import_pybullet` when the first :class:`NaoSim` is built
-(not when this module is imported), with its "pybullet build time" banner silenced.
+pybullet is imported by :func:`~torch_pepper.envs.nao.loader.import_pybullet` when the first
+:class:`NaoSim` is built (not when this module is imported), without its banner.
 
 pybullet runs with 1/240 s time steps, 50 solver iterations,
 ``deterministicOverlappingPairs=1``, lateral friction 1.0 on feet and ground, no
@@ -16,67 +16,20 @@ a pybullet state).
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import math
-import os
-import sys
 
 import numpy as np
 
+from . import loader
+from .loader import import_pybullet
 from .model import IGNORED_ACTION_DIM, JOINT_NAMES, L_HIP_YAW_PITCH, NUM_STEPS
 from .reward import HoldRecord, fall_reward, lift_reward, sole_heights
 from .settings import NaoSimSettings
 from .urdf import FOOT_SIZE, SOLE_OFFSET, foot_box_center, load_facts, standing_posture, temporary_urdf
 
-__all__ = ["NaoSim", "import_pybullet"]
+__all__ = ["NaoSim"]
 
-p = None  # the pybullet module once import_pybullet() has run (every NaoSim method runs after it)
-
-
-def _flush_c_stdout() -> None:
-    with contextlib.suppress(Exception):  # no C library reachable: nothing buffered to flush
-        ctypes.CDLL(None).fflush(None)
-
-
-def import_pybullet():
-    """The ``pybullet`` module, imported on first use without its "pybullet build time" banner.
-
-    The banner is printed by the C extension at import (on file descriptor 1 or 2, depending
-    on the build), which no ``sys.stdout`` redirection reaches: both descriptors point at
-    ``os.devnull`` for the import (C's buffers flushed before they are restored). Every
-    process (the parent and each pool worker) imports pybullet through here.
-    """
-    global p
-    if p is None:
-        if "pybullet" not in sys.modules:
-            with _silenced_fds(1, 2):
-                import pybullet  # noqa: F401
-        p = sys.modules["pybullet"]
-    return p
-
-
-@contextlib.contextmanager
-def _silenced_fds(*fds: int):
-    """File descriptors ``fds`` point at ``os.devnull`` inside the block (C-level output too)."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    _flush_c_stdout()
-    saved = {}
-    for fd in fds:
-        with contextlib.suppress(OSError):  # a closed descriptor prints nothing anyway
-            saved[fd] = os.dup(fd)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        for fd in saved:
-            os.dup2(devnull, fd)
-        yield
-    finally:
-        _flush_c_stdout()
-        for fd, copy in saved.items():
-            os.dup2(copy, fd)
-            os.close(copy)
-        os.close(devnull)
-
+p = loader.pybullet  # the pybullet module once a NaoSim has been built (every method runs after that)
 
 def _min_jerk(s: np.ndarray) -> np.ndarray:
     return s**3 * (10.0 - 15.0 * s + 6.0 * s**2)
@@ -123,7 +76,8 @@ class NaoSim:
         if not isinstance(settings, NaoSimSettings):
             raise ValueError(f"settings must be a NaoSimSettings, got {type(settings).__name__}")
         self.settings = settings
-        import_pybullet()
+        global p
+        p = import_pybullet()
         facts = load_facts()
         joints = {j["name"]: j for j in facts["joints"]}
         self.lower = np.array([joints[n]["lower"] for n in JOINT_NAMES])
