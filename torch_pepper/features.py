@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -38,8 +40,8 @@ class GaussianTimeFeatures(nn.Module):
         super().__init__()
         if num_features < 1:
             raise ValueError(f"num_features must be >= 1, got {num_features}")
-        if variance <= 0:
-            raise ValueError(f"variance must be > 0, got {variance}")
+        if not (variance > 0 and math.isfinite(variance)):
+            raise ValueError(f"variance must be a positive number (steps^2), got {variance}")
         self.num_features = int(num_features)
         self.variance = float(variance)
         self.register_buffer(
