@@ -247,7 +247,7 @@ def test_resume_without_a_usable_checkpoint_is_one_line(tmp_path, finished, caps
 def test_resume_of_another_tasks_run_is_refused(finished, capsys):
     before = snapshot(finished)
     assert main(["arm", "--resume", str(finished), "--no-progress", "--logger", "none"]) == 2
-    assert "holds a bukin run" in one_line(capsys)
+    assert "holds a run of the bukin task" in one_line(capsys)
     assert snapshot(finished) == before
 
 

@@ -160,7 +160,7 @@ def _resumed_config(args, spec: TaskSpec, given: set[str]) -> dict:
     state = load_checkpoint(args.resume)
     task = state.get("task") or state.get("results", {}).get("task")
     if task is not None and task != spec.name:
-        raise UsageError(f"{args.resume} holds a {task} run, not a {spec.name} run; resume it with "
+        raise UsageError(f"{args.resume} holds a run of the {task} task, not of {spec.name}; resume it with "
                          f"{PROG} {task} --resume {args.resume}")
     config = state["config"]
     run_values = dict(config, **config.get("extra", {}))
