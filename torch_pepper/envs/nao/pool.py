@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import math
 import multiprocessing as mp
+import pickle
 import traceback
 from multiprocessing.connection import wait
 
@@ -26,6 +27,18 @@ from .settings import NaoSimSettings
 __all__ = ["NaoRolloutPool"]
 
 
+# Messages travel as plain pickles (tensors copied by value, a few kB a call). A bare
+# ``Connection.send`` of a tensor goes through torch's multiprocessing reductions, which
+# share its storage by passing a file descriptor through a resource-sharer handshake; a
+# worker killed during that handshake left both sides waiting for each other for good.
+def _put(conn, obj) -> None:
+    conn.send_bytes(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _get(conn):
+    return pickle.loads(conn.recv_bytes())
+
+
 def _worker_main(conn, settings: NaoSimSettings) -> None:
     """A worker process: ``("build", m)`` -> a fresh env of ``m`` robots; ``("episodes", actions
     (m, T, 26))`` -> their TensorDict ``[m, T]``; ``("close",)`` -> exit."""
@@ -35,7 +48,7 @@ def _worker_main(conn, settings: NaoSimSettings) -> None:
     env = None
     try:
         while True:
-            msg = conn.recv()
+            msg = _get(conn)
             if msg[0] == "close":
                 break
             try:
@@ -44,13 +57,13 @@ def _worker_main(conn, settings: NaoSimSettings) -> None:
                         env.close()
                     env = None
                     env = NaoOneLegEnv([msg[1]], settings=settings)
-                    conn.send(("ok", None))
+                    _put(conn, ("ok", None))
                 else:
                     td = env.episode_from_actions(msg[1])
                     td.names = None
-                    conn.send(("ok", td))
+                    _put(conn, ("ok", td))
             except Exception:  # noqa: BLE001 - reported to the parent, which names this worker
-                conn.send(("error", traceback.format_exc(limit=-3)))
+                _put(conn, ("error", traceback.format_exc(limit=-3)))
     except (EOFError, OSError, KeyboardInterrupt):  # the parent is gone
         pass
     finally:
@@ -141,7 +154,7 @@ class NaoRolloutPool:
         if not self._procs[i].is_alive():
             raise self._failure(i, f"idle between calls (found dead before {doing})")
         try:
-            self._conns[i].send(msg)
+            _put(self._conns[i], msg)
         except (BrokenPipeError, EOFError, OSError):
             raise self._failure(i, doing) from None
 
@@ -151,7 +164,7 @@ class NaoRolloutPool:
         try:
             if not conn.poll():  # the sentinel fired first: the process has ended
                 raise EOFError
-            status, payload = conn.recv()
+            status, payload = _get(conn)
         except (EOFError, OSError):
             raise self._failure(i, doing) from None
         if status == "error":
@@ -226,7 +239,7 @@ class NaoRolloutPool:
         """Stop the workers (they exit on their own; any still running after 5 s are killed)."""
         for conn in self._conns:
             with contextlib.suppress(Exception):
-                conn.send(("close",))
+                _put(conn, ("close",))
         for w in self._procs:
             with contextlib.suppress(Exception):
                 w.join(timeout=5)
