@@ -306,3 +306,17 @@ def test_tensorboard_logger(tmp_path):
     pytest.importorskip("tensorboard", reason="the [tensorboard] extra is not installed")
     assert main(["bukin", *TINY[:-1], "tensorboard", "--out", str(tmp_path)]) == 0
     assert list((tmp_path / "bukin").glob("events.out.tfevents.*"))
+
+
+def test_a_setting_the_library_refuses_is_one_line_too(tmp_path, capsys, monkeypatch):
+    """RunConfig's own checks stand behind the parser's: their ValueError is one line, exit 2."""
+    from torch_pepper.runner import RunConfig
+
+    def refuse(self):
+        raise ValueError("trials must be >= 1\n  (a refused setting)")
+
+    monkeypatch.setattr(RunConfig, "check", refuse)
+    out = tmp_path / "run"
+    assert main(["bukin", "--trials", "1", "--iterations", "1", "--no-progress", "--out", str(out)]) == 2
+    assert "trials must be >= 1 (a refused setting)" in one_line(capsys)
+    assert not out.exists()

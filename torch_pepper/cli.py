@@ -252,7 +252,11 @@ def main(argv: list[str] | None = None) -> int:
     threadpool_limits(args.threads)  # numpy's BLAS too (pycma's eigendecompositions)
     torch.set_flush_denormal(True)  # far-off Gaussian features are float32 denormals: 8x slower matmuls
     out, resume = Path(args.out), args.resume is not None
-    cfg = RunConfig(**config)
+    try:
+        cfg = RunConfig(**config)  # the library's own checks, behind the command line's
+    except ValueError as exc:
+        print(f"{PROG}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
     options = {o.name: getattr(args, o.name) for o in spec.options if not o.in_config}
     try:
         run = spec.load()
