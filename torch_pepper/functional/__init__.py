@@ -25,6 +25,7 @@ carry ``Q = 0``: every sum below is weighted by ``Q``, so they drop out exactly.
 tensor([[6., 5., 3.]])
 """
 
+from . import latent, pepper, power, reps, rewards
 from .latent import grow_latent_column, latent_column_variances, principal_axes, prune_latent_column
 from .pepper import (
     feature_weights,
@@ -57,35 +58,5 @@ from .rewards import (
     valid_mask,
 )
 
-__all__ = [
-    "check_rewards",
-    "valid_mask",
-    "reward_to_go",
-    "reward_scale",
-    "exp_reward",
-    "select_elites",
-    "gather_rollouts",
-    "feature_weights",
-    "mean_update",
-    "pepper_e_step",
-    "latent_moments",
-    "pepper_w_update",
-    "pepper_noise_update",
-    "pepper_marginal_log_likelihood",
-    "pepper_expected_log_likelihood",
-    "latent_column_variances",
-    "principal_axes",
-    "prune_latent_column",
-    "grow_latent_column",
-    "power_covariance_update",
-    "power_diagonal_update",
-    "power_full_update",
-    "power_joint_update",
-    "floor_covariance",
-    "gaussian_log_likelihood",
-    "effective_sample_size",
-    "reps_kl",
-    "reps_temperature",
-    "reps_weights",
-    "feature_credit",
-]
+#: every submodule's public functions (each module's own ``__all__`` is the one list)
+__all__ = [*rewards.__all__, *reps.__all__, *pepper.__all__, *power.__all__, *latent.__all__]
