@@ -16,7 +16,7 @@ from .. import functional as F
 from ..policies import THETA_KEY
 from .weighting import make_weighting
 
-__all__ = ["EMBatch"]
+__all__ = ["EMBatch", "in_parameter_space"]
 
 
 @dataclass
@@ -48,6 +48,38 @@ class EMBatch:
         if self.theta is not None:
             pairs.append((self.theta, other.theta))
         return all(x.shape == y.shape and torch.equal(x, y) for x, y in pairs)
+
+
+def in_parameter_space(batch: EMBatch) -> EMBatch:
+    """``batch`` with the columns of its rollouts' ``Theta`` as the samples (``space="parameter"``).
+
+    In action space (the thesis's, ``space="action"``) every valid step is a sample ``a_t = Theta_h phi_t``, weighted by ``Q`` and
+    scaled by ``|phi_t|^2``; the mean update (3.16) is then a *matrix*-weighted average of the
+    rollouts' ``Theta_h``, each weighted by ``sum_t Q phi_t phi_t^T / |phi_t|^2``. With the
+    thesis's time features every rollout has the same ``phi_t``, so that is a weighted average.
+    With features that differ from rollout to rollout (observations: every rollout visits its
+    own states), the matrices differ and the average can leave the cloud of the ``Theta_h``
+    drawn; the parameter-space form avoids it.
+
+    In parameter space the samples are the columns of the recorded ``Theta_h`` (each
+    ``~ N(M_j, W W^T + D)`` under PePPER's model, 3.24): the same closed-form updates run on
+    ``a = Theta_h e_j`` with the unit features ``phi = e_j`` (``|phi|^2 = 1``), every column
+    weighted by its rollout's weight ``R_h`` (the top-k return ``Q_1`` or the REPS weight). The
+    mean is then ``sum_h R_h Theta_h / sum_h R_h`` and ``W``, ``D`` the weighted PPCA of the
+    columns' deviations: episode-based EM, as PoWER's episodic form, CMA-ES and PI^BB average
+    parameters.
+
+    ``a``: ``(*B, k p, d)`` the columns ``Theta_h e_j``; ``phi``: ``(*B, k p, p)`` the unit
+    vectors ``e_j``; ``Q``: ``(*B, k p)`` the rollout weights ``R_h``, repeated per column.
+    ``rollout_weight``, ``theta`` and ``returns`` are kept.
+    """
+    theta = batch.theta  # (*B, k, d, p)
+    *lead, k, d, p = theta.shape
+    a = theta.transpose(-1, -2).reshape(*lead, k * p, d)
+    eye = torch.eye(p, dtype=theta.dtype, device=theta.device)
+    phi = eye.expand(*lead, k, p, p).reshape(*lead, k * p, p)
+    Q = batch.rollout_weight.to(theta.dtype).unsqueeze(-1).expand(*lead, k, p).reshape(*lead, k * p)
+    return EMBatch(a=a, phi=phi, Q=Q, rollout_weight=batch.rollout_weight, theta=theta, returns=batch.returns)
 
 
 def _all_finite(x: Tensor) -> bool:
@@ -96,6 +128,10 @@ class _EMLoss(LossModule):
             (:func:`~torch_pepper.functional.feature_credit`), its weights normalised to sum
             1 at every step; a rollout's weight ``R_h`` (for diagnostics and PoWER's
             covariances) is then the sum of its steps' weights.
+        space: ``"action"`` (the thesis's: every valid step's action is a sample) or
+            ``"parameter"`` (the columns of each selected rollout's ``("exploration", "theta")``
+            are the samples, weighted by the rollout's weight: for features that differ
+            between rollouts, e.g. observations; see :func:`in_parameter_space`).
         The strings are turned into a :class:`~torch_pepper.objectives.weighting.RolloutWeighting`
         once, here (:attr:`weighting`).
     """
@@ -124,8 +160,12 @@ class _EMLoss(LossModule):
         weighting: str = "topk",
         epsilon: float = 1.0,
         credit: str = "episode",
+        space: str = "action",
     ) -> None:
         super().__init__()
+        if space not in ("action", "parameter"):
+            raise ValueError(f"space must be 'action' or 'parameter', got {space!r}")
+        self.space = space
         if elites is not None and (isinstance(elites, bool) or int(elites) != elites or elites < 1):
             raise ValueError(f"elites k must be a whole number >= 1 (or None for all rollouts), got {elites!r}")
         if temperature is not None and not (temperature > 0 and math.isfinite(temperature)):
@@ -190,15 +230,22 @@ class _EMLoss(LossModule):
         w = self.weighting(r, phi, mask, k, nb)
         pick = lambda x: F.gather_rollouts(x, w.idx, nb)  # noqa: E731
         flat = lambda x: x.reshape(*x.shape[:nb], k * T, *x.shape[nb + 2 :])  # noqa: E731
-        return EMBatch(a=flat(pick(a)), phi=flat(pick(phi)), Q=flat(w.Q), rollout_weight=w.rollout_weight,
-                       theta=None if theta is None else pick(theta), returns=w.returns)
+        batch = EMBatch(a=flat(pick(a)), phi=flat(pick(phi)), Q=flat(w.Q), rollout_weight=w.rollout_weight,
+                        theta=None if theta is None else pick(theta), returns=w.returns)
+        if self.space == "parameter":
+            self._require_theta(batch)
+            batch = in_parameter_space(batch)
+        return batch
 
     def _exploration(self, batch: EMBatch, M_ref: Tensor) -> Tensor:
         """``e_h = Theta_h - M_ref`` of the selected rollouts, ``(*B, k, d, p)``."""
+        return self._require_theta(batch) - M_ref.unsqueeze(-3)
+
+    def _require_theta(self, batch: EMBatch) -> Tensor:
         if batch.theta is None:
             raise KeyError(f"the rollout batch has no {self.tensor_keys.theta!r} entry: this update needs "
                            "each rollout's exploration (wrap the env with torch_pepper.envs.episodic_exploration)")
-        return batch.theta - M_ref.unsqueeze(-3)
+        return batch.theta
 
     def _check_update(self, **new: Tensor | None) -> None:
         """Refuse to write non-finite values (the parameters stay as they were)."""
