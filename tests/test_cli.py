@@ -80,7 +80,8 @@ def test_defaults_build_the_documented_run_config(name, tmp_path, monkeypatch):
         return {}
 
     monkeypatch.setattr(import_module(TASKS[name].module), "run", fake_run)
-    assert main([name, "--out", str(tmp_path / "o"), "--logger", "none"]) == 0
+    env_id = ["Pendulum-v1"] if name == "gym" else []
+    assert main([name, *env_id, "--out", str(tmp_path / "o"), "--logger", "none"]) == 0
     deg2 = (math.pi / 180.0) ** 2
     expected = {
         "arm": RunConfig(algos=["pepper", "pepper-isotropic", "power-static", "power-diagonal", "power-full",
@@ -90,6 +91,11 @@ def test_defaults_build_the_documented_run_config(name, tmp_path, monkeypatch):
                          init_variance=0.01, variance_floor=1e-6),
         "bukin": RunConfig(algos=["pepper"], trials=10, iterations=100, rollouts=20, elites=5, latent_dim=1,
                            init_variance=4.0, variance_floor=1e-12, extra={"temperature": 0.01}),
+        # None: derived from the env by torch_pepper.train
+        "gym": RunConfig(algos=["pepper"], trials=1, iterations=100, rollouts=20, elites=None, latent_dim=None,
+                         init_variance=None, variance_floor=1e-6,
+                         extra={"env_id": "Pendulum-v1", "features": "observation", "max_steps": None,
+                                "weighting": "reps", "temperature": None, "space": None}),
     }[name]
     assert seen["cfg"] == expected
     assert seen["options"] == ({"workers": 2} if name == "nao" else {})

@@ -19,6 +19,7 @@ _EXPORTS = {
     "LatentDimRule": ".latent",
     "PePPERLoss": ".objectives",
     "PoWERLoss": ".objectives",
+    "train": ".training",
 }
 
 __all__ = ["functional", *_EXPORTS]

@@ -1,4 +1,5 @@
-"""``torch-pepper arm|nao|bukin [options]`` (also ``python -m torch_pepper``).
+"""``torch-pepper arm|nao|bukin [options]`` and ``torch-pepper gym ENV_ID [options]`` (also
+``python -m torch_pepper``).
 
 The commands and their defaults are the task registry, :data:`torch_pepper.tasks.TASKS`
 (the thesis's setups). The arguments are checked before anything heavy is imported: torch
@@ -28,6 +29,13 @@ PROG = "torch-pepper"
 #: ``config``); a resumed run takes them from its checkpoint.
 CONFIG_OPTIONS = ("algos", "trials", "iterations", "rollouts", "elites", "latent_dim", "init_variance",
                   "seed", "device", "variance_floor", "estep", "checkpoint_every")
+
+
+#: What a default of None means, where it is not "derived from the env".
+DERIVED = {"elites": "each algorithm's own: all rollouts under REPS, half otherwise",
+           "temperature": "none", "space": "parameter with observation features, else action",
+           "max_steps": "the env's time limit", "latent_dim": "ceil(d / 2) of the env's d action dims",
+           "init_variance": "the first actions' spread is a quarter of the action range"}
 
 
 class UsageError(Exception):
@@ -86,7 +94,10 @@ def _add_task(sub, spec: TaskSpec) -> None:
 
     def add(flag: str, help: str, **kw) -> None:
         key = flag[2:].replace("-", "_")
-        shown = f" (default: {_shown(d[key])})" if key in d else ""
+        shown = ""
+        if key in d:  # None: the task derives the value (torch_pepper.train, from the env)
+            value = _shown(d[key]) if d[key] is not None else DERIVED.get(key, "from the env")
+            shown = f" (default: {value})"
         p.add_argument(flag, default=None, help=help + shown, **kw)
 
     # every option defaults to None, so that main() knows which were given (see --resume)
@@ -95,7 +106,7 @@ def _add_task(sub, spec: TaskSpec) -> None:
     add("--iterations", "updates per trial", type=whole_number(1), metavar="N")
     add("--rollouts", "H, rollouts per iteration", type=whole_number(1), metavar="H")
     add("--elites", "k, best rollouts used per update (at most H)", type=whole_number(1), metavar="K")
-    add("--latent-dim", f"n, PePPER's latent dims (1 to {spec.action_dim}), or 'auto' (pruned and grown while "
+    add("--latent-dim", f"n, PePPER's latent dims (1 to {spec.action_dim or 'd'}), or 'auto' (pruned and grown while "
         "learning)", type=_latent_dim, metavar="N")
     add("--init-variance", "s0, initial exploration variance per parameter (rad^2)", type=number_above(0.0), metavar="S0")
     add("--variance-floor", "lower bound of every exploration variance after an update (> 0)",
@@ -105,14 +116,19 @@ def _add_task(sub, spec: TaskSpec) -> None:
     add("--seed", "seed of every random draw", type=whole_number(0), metavar="N")
     add("--device", "torch device of the searches and the env", metavar="DEV")
     add("--threads", "torch and BLAS threads", type=whole_number(1), metavar="N")
-    add("--out", f"output folder (default: runs/{spec.name})", type=Path, metavar="DIR")
+    where = "/".join(["runs", spec.name] + [o.metavar for o in spec.options if o.positional])
+    add("--out", f"output folder (default: {where})", type=Path, metavar="DIR")
     add("--resume", "continue the run in this folder, with its own settings", type=Path, metavar="DIR")
     add("--checkpoint-every", "least seconds between checkpoints, at least 10x the time one takes "
         "(0: after every iteration)", type=_seconds, metavar="S")
     add("--logger", "torchrl logger for the per-iteration metrics (written under the output folder)",
         choices=LOGGERS)
     for option in spec.options:
-        add(option.flag, option.help, type=option.parse, metavar=option.metavar)
+        if option.positional:  # optional only for --resume: checked in _prepare
+            p.add_argument(option.name, nargs="?", default=None, type=option.parse, metavar=option.metavar,
+                           help=option.help)
+        else:
+            add(option.flag, option.help, type=option.parse, metavar=option.metavar)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -199,13 +215,19 @@ def _prepare(argv: list[str] | None):
         args.out = args.resume
         config = _resumed_config(args, spec, given)
     else:
+        for option in spec.options:
+            if option.positional and getattr(args, option.name) is None:
+                raise UsageError(f"{spec.name} needs {option.metavar}, {option.help} (e.g. {PROG} {spec.name} "
+                                 f"InvertedPendulum-v5), or --resume DIR")
         algos = _check_algos(args.algos)
-        if args.elites > args.rollouts:
+        if args.elites is not None and args.elites > args.rollouts:
             raise UsageError(f"--elites {args.elites} must be at most --rollouts {args.rollouts}")
-        if args.latent_dim != "auto" and args.latent_dim > spec.action_dim:
+        if spec.action_dim is not None and args.latent_dim not in ("auto", None) and args.latent_dim > spec.action_dim:
             raise UsageError(f"--latent-dim {args.latent_dim} exceeds the {spec.name} task's {spec.action_dim} "
                              f"action dims; give 1 to {spec.action_dim} or 'auto'")
-        args.out = args.out if args.out is not None else Path("runs") / spec.name
+        # a command with an argument (the env id) gets a folder per value
+        named = [getattr(args, o.name) for o in spec.options if o.positional]
+        args.out = args.out if args.out is not None else Path("runs", spec.name, *named)
         config = {key: getattr(args, key) for key in CONFIG_OPTIONS}
         config["algos"] = algos
         config["extra"] = {o.name: getattr(args, o.name) for o in spec.options if o.in_config}

@@ -7,7 +7,7 @@ can list and check the names without importing torch.
 
 from __future__ import annotations
 
-__all__ = ["ALGORITHMS", "COMPARISON"]
+__all__ = ["ALGORITHMS", "COMPARISON", "FEATURE_KINDS"]
 
 #: Every algorithm name, in the order the command line lists them.
 ALGORITHMS = (
@@ -23,3 +23,7 @@ ALGORITHMS = (
 
 #: The seven algorithms of the thesis's comparison (DESIGN), run by ``torch-pepper arm``.
 COMPARISON = ALGORITHMS[:7]
+
+#: The feature choices of :func:`torch_pepper.train` and ``torch-pepper gym --features``:
+#: time (open loop), the observation (feedback), or both.
+FEATURE_KINDS = ("time", "observation", "time+observation")

@@ -39,6 +39,10 @@ class IterationHook:
     def __call__(self, algo: str, iteration: int, search: Search, td: TensorDictBase) -> None:
         pass
 
+    def start(self, algo: str) -> None:
+        """Called when an algorithm starts afresh (not on its resume), before its first
+        episode: a hook that keeps per-algorithm state resets it here."""
+
     def state_dict(self) -> dict:
         return {}
 
@@ -61,6 +65,10 @@ class Task:
             are already >= 0.
         on_iteration: optional :class:`IterationHook` (anything with its three methods).
         dtype: of the search's tensors.
+        weighting: how the EM algorithms weigh rollouts, ``"topk"`` (the thesis) or ``"reps"``
+            (signed returns), see :class:`~torch_pepper.search.SearchSettings`.
+        space: where the EM algorithms fit their exploration, ``"action"`` (the thesis) or
+            ``"parameter"`` (the rollouts' ``Theta``), see :class:`~torch_pepper.search.SearchSettings`.
         credit: how an algorithm whose registry entry declares ``credit`` (``pepper-adaptive``'s
             REPS) credits the steps of a rollout: ``"episode"``, or ``"features"`` (only for
             tasks where a step's reward depends on that step's action alone), see
@@ -76,6 +84,8 @@ class Task:
     temperature: float | None = None
     on_iteration: IterationHook | None = None
     dtype: torch.dtype = torch.float32
+    weighting: str = "topk"
+    space: str = "action"
     credit: str = "episode"
 
     def __post_init__(self) -> None:
@@ -101,15 +111,20 @@ def _number(name: str, value, *, positive: bool) -> None:
 @dataclass
 class RunConfig:
     """The shared settings of one run (DESIGN's command-line options), checked when made and
-    again when a run starts (:meth:`check`)."""
+    again when a run starts (:meth:`check`).
+
+    ``elites=None``: each algorithm's own default (see :func:`~torch_pepper.search.make_search`).
+    ``latent_dim=None`` / ``init_variance=None``: the task's default, for tasks that derive
+    them from the env (:func:`torch_pepper.train` does, before the run starts).
+    """
 
     algos: Sequence[str]
     trials: int
     iterations: int
     rollouts: int
-    elites: int
-    latent_dim: int | str
-    init_variance: float
+    elites: int | None
+    latent_dim: int | str | None
+    init_variance: float | None
     seed: int = 0
     device: str = "cpu"
     variance_floor: float = 1e-6
@@ -133,12 +148,14 @@ class RunConfig:
         _whole("trials", self.trials, 1)
         _whole("iterations", self.iterations, 0)
         _whole("rollouts", self.rollouts, 1)
-        _whole("elites", self.elites, 1)
-        if self.elites > self.rollouts:
-            raise ValueError(f"RunConfig.elites ({self.elites}) must be at most rollouts ({self.rollouts})")
-        if self.latent_dim != "auto":
+        if self.elites is not None:
+            _whole("elites", self.elites, 1)
+            if self.elites > self.rollouts:
+                raise ValueError(f"RunConfig.elites ({self.elites}) must be at most rollouts ({self.rollouts})")
+        if self.latent_dim not in ("auto", None):
             _whole("latent_dim", self.latent_dim, 1)
-        _number("init_variance", self.init_variance, positive=True)
+        if self.init_variance is not None:
+            _number("init_variance", self.init_variance, positive=True)
         # a floor of 0 lets a variance collapse to exactly 0, and the next update then fails
         _number("variance_floor", self.variance_floor, positive=True)
         _number("checkpoint_every", self.checkpoint_every, positive=False)
@@ -157,8 +174,12 @@ def _stats(x: Tensor) -> tuple[float, float]:
 
 
 def evaluate_mean(task: Task, search: Search) -> dict[str, Tensor]:
-    """The mean policy's return and task metrics, per trial ``(*B,)``."""
-    td = task.env.episode(search.mean.unsqueeze(-3))  # one rollout per learner: [*B, 1, T]
+    """The mean policy's return and task metrics, per trial ``(*B,)``, played under torchrl's
+    ``ExplorationType.DETERMINISTIC``."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = task.env.episode(search.mean.unsqueeze(-3))  # one rollout per learner: [*B, 1, T]
     out = {"return": episode_returns(td)[..., 0]}
     out.update({k: v.reshape(out["return"].shape) for k, v in task.metrics(td, search).items()})
     return out
@@ -195,6 +216,9 @@ def run_algorithm(
     """
     from tqdm.auto import tqdm
 
+    if cfg.latent_dim is None or cfg.init_variance is None:
+        raise ValueError("RunConfig.latent_dim and init_variance must be set before a run (None is a task's "
+                         "placeholder for a value it derives from the env)")
     g = torch.Generator().manual_seed(cfg.seed)
     mean0 = None if task.mean0 is None else task.mean0(cfg.trials, g).to(cfg.device, task.dtype)
     search = make_search(
@@ -209,6 +233,8 @@ def run_algorithm(
         temperature=task.temperature,
         variance_floor=cfg.variance_floor,
         estep=cfg.estep,
+        weighting=task.weighting,
+        space=task.space,
         credit=task.credit,
         mean0=mean0,
         seed=cfg.seed,
@@ -250,6 +276,9 @@ def run_algorithm(
     if resume is not None:
         final = resume["final"]
     else:
+        on_start = getattr(hook, "start", None)  # optional: IterationHook has it
+        if on_start is not None:
+            on_start(algo)
         final = record(0)
         save(0, final)
     bar = tqdm(range(done, cfg.iterations), desc=f"{task.name}:{algo}", disable=not progress,

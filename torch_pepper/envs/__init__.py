@@ -1,4 +1,5 @@
-"""TorchRL environments of the thesis's experiments, and the transforms the actor needs."""
+"""TorchRL environments of the thesis's experiments, the transforms the actor needs, and the
+feature transforms that put PePPER on any env."""
 
 from __future__ import annotations
 
@@ -8,8 +9,11 @@ from torchrl.envs import Compose, EnvBase, InitTracker, TensorDictPrimer, Transf
 from ..policies import THETA_KEY
 from .arm import ArmTrackingEnv
 from .bukin import BukinEnv, bukin6
+from .features import ObservationFeatures, TimeFeatures, feature_transform, with_features
+from .gym import GymFactory
 
-__all__ = ["ArmTrackingEnv", "BukinEnv", "NaoOneLegEnv", "SeededEnvFactory", "bukin6", "episodic_exploration"]
+__all__ = ["ArmTrackingEnv", "BukinEnv", "GymFactory", "NaoOneLegEnv", "ObservationFeatures", "SeededEnvFactory",
+           "TimeFeatures", "bukin6", "episodic_exploration", "feature_transform", "with_features"]
 
 
 def episodic_exploration(env: EnvBase, policy) -> TransformedEnv:

@@ -88,13 +88,23 @@ class SearchSettings:
     Attributes:
         action_dim, feature_dim: ``d``, ``p``.
         batch_shape: ``*B``, the independent learners (trials).
-        rollouts: ``H`` per iteration. elites: ``k``, the best rollouts an update uses.
+        rollouts: ``H`` per iteration. elites: ``k``, the best rollouts an update uses, or
+            None for the algorithm's own default (:func:`default_elites`).
         init_variance: ``s0`` per parameter (rad^2).
         latent_dim: PePPER's ``n`` or ``"auto"``.
         temperature: ``lambda`` of the reward transform ``exp(-lambda cost)``, None if the
             rewards are already >= 0.
         variance_floor: lower bound of every exploration variance after an update.
         estep: PePPER's E-step order, ``"new-mean"`` or ``"old-mean"``.
+        weighting: how the EM searches weigh their rollouts: ``"topk"`` (the thesis: the
+            ``k`` best, by reward-to-go; rewards must be ``>= 0`` or pass through
+            ``temperature``) or ``"reps"`` (episode-based REPS under the KL bound ``epsilon``:
+            returns of any sign and scale). ``pepper-adaptive`` and CMA-ES keep their own.
+        epsilon: the REPS KL bound of ``weighting="reps"``.
+        space: where the EM searches fit their exploration: ``"action"`` (the thesis's: every
+            step's action ``a_t = Theta phi_t`` is a sample) or ``"parameter"`` (each rollout's
+            recorded ``Theta_h``, its columns the samples: for features that differ between
+            rollouts, such as observations), see :class:`~torch_pepper.PePPERLoss`.
         credit: how REPS credits the steps of a rollout (``pepper-adaptive``):
             ``"episode"`` for tasks with dynamics, ``"features"`` for tasks whose step reward
             depends on that step's action alone (see :class:`~torch_pepper.PePPERLoss`).
@@ -107,12 +117,15 @@ class SearchSettings:
     feature_dim: int
     batch_shape: Sequence[int]
     rollouts: int
-    elites: int
+    elites: int | None
     init_variance: float
     latent_dim: int | str = 1
     temperature: float | None = None
     variance_floor: float = 1e-6
     estep: str = "new-mean"
+    weighting: str = "topk"
+    epsilon: float = 1.0
+    space: str = "action"
     credit: str = "episode"
     mean0: Tensor | None = None
     seed: int = 0
@@ -122,11 +135,15 @@ class SearchSettings:
     def __post_init__(self) -> None:
         if not (isinstance(self.rollouts, int) and self.rollouts >= 1):
             raise ValueError(f"rollouts H must be a whole number >= 1, got {self.rollouts!r}")
-        if not (isinstance(self.elites, int) and 1 <= self.elites <= self.rollouts):
+        if self.elites is not None and not (isinstance(self.elites, int) and 1 <= self.elites <= self.rollouts):
             raise ValueError(
                 f"elites k={self.elites} must be between 1 and the number of rollouts H={self.rollouts}"
             )
         _positive_finite("init_variance", self.init_variance)
+
+    def elites_or(self, default: int) -> int:
+        """:attr:`elites`, or ``default`` where it is None."""
+        return default if self.elites is None else self.elites
 
     def initial_mean(self) -> Tensor:
         """``(*B, d, p)``: :attr:`mean0`, or zeros."""

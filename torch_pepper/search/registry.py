@@ -55,6 +55,16 @@ def _generator(s: SearchSettings) -> torch.Generator:
     return torch.Generator(device=s.device or "cpu").manual_seed(s.seed)
 
 
+def _em_weighting(s: SearchSettings) -> dict:
+    """The EM losses' weighting keywords: top-k (default ``k = H / 2``, the thesis arm's 25
+    of 50) or REPS (default: every rollout; rewards of any sign)."""
+    if s.weighting == "reps":
+        return dict(elites=s.elites, weighting="reps", epsilon=s.epsilon, credit=s.credit, temperature=s.temperature,
+                    space=s.space)
+    return dict(elites=s.elites_or(max(1, s.rollouts // 2)), weighting=s.weighting, temperature=s.temperature,
+                space=s.space)
+
+
 def _start(search: EMSearch, s: SearchSettings) -> EMSearch:
     with torch.no_grad():
         search.policy.M.copy_(s.initial_mean())
@@ -62,11 +72,10 @@ def _start(search: EMSearch, s: SearchSettings) -> EMSearch:
 
 
 def _pepper(s: SearchSettings, *, noise: str) -> Search:
-    """PePPER, top-k weighting (Alg. 1 ``"isotropic"``, Alg. 2 ``"diagonal"``)."""
+    """PePPER (Alg. 1 ``"isotropic"``, Alg. 2 ``"diagonal"``), weighted as ``s.weighting`` says."""
     g = _generator(s)
     policy = PePPERPolicy(latent_dim=s.latent_dim, noise=noise, generator=g, **_policy_kwargs(s))
-    loss = PePPERLoss(policy, estep=s.estep, generator=g, elites=s.elites, temperature=s.temperature,
-                      variance_floor=s.variance_floor)
+    loss = PePPERLoss(policy, estep=s.estep, generator=g, variance_floor=s.variance_floor, **_em_weighting(s))
     return _start(PePPERSearch(policy, loss, rollouts=s.rollouts, generator=g), s)
 
 
@@ -77,21 +86,22 @@ def _pepper_adaptive(s: SearchSettings) -> Search:
     g = _generator(s)
     policy = PePPERPolicy(latent_dim=s.latent_dim, noise="diagonal", generator=g, **_policy_kwargs(s))
     loss = PePPERLoss(policy, elites=None, weighting="reps", epsilon=ADAPTIVE_EPSILON, credit=s.credit,
-                      exploration_centre=ADAPTIVE_CENTRE, variance_floor=s.variance_floor, generator=g)
+                      exploration_centre=ADAPTIVE_CENTRE, variance_floor=s.variance_floor, generator=g, space=s.space)
     return _start(PePPERSearch(policy, loss, rollouts=s.rollouts, generator=g), s)
 
 
 def _power(s: SearchSettings, *, covariance: str) -> Search:
-    """PoWER with the given exploration covariance, top-k weighting."""
+    """PoWER with the given exploration covariance, weighted as ``s.weighting`` says."""
     g = _generator(s)
     policy = PoWERPolicy(covariance=covariance, **_policy_kwargs(s))
-    loss = PoWERLoss(policy, elites=s.elites, temperature=s.temperature, variance_floor=s.variance_floor)
+    loss = PoWERLoss(policy, variance_floor=s.variance_floor, **_em_weighting(s))
     return _start(EMSearch(policy, loss, rollouts=s.rollouts, generator=g), s)
 
 
 def _cmaes(s: SearchSettings) -> Search:
-    return CMAESSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, elites=s.elites,
-                       seed=s.seed)
+    # elites None: pycma's own default, CMA_mu = popsize // 2
+    return CMAESSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts,
+                       elites=s.elites_or(max(1, s.rollouts // 2)), seed=s.seed)
 
 
 #: Every algorithm by name, in the order the command line lists them.
@@ -111,7 +121,8 @@ def make_search(algo: str, **settings) -> Search:
     """Build one of :data:`ALGORITHMS` with the shared settings (keywords of
     :class:`SearchSettings`: ``action_dim``, ``feature_dim``, ``batch_shape``, ``rollouts``,
     ``elites``, ``init_variance``, and optionally ``latent_dim``, ``temperature``,
-    ``variance_floor``, ``estep``, ``credit``, ``mean0``, ``seed``, ``dtype``, ``device``).
+    ``variance_floor``, ``estep``, ``weighting``, ``epsilon``, ``credit``, ``mean0``, ``seed``,
+    ``dtype``, ``device``).
 
     >>> s = make_search("pepper", action_dim=3, feature_dim=2, batch_shape=(4,), rollouts=6,
     ...                 elites=3, init_variance=0.1, latent_dim=1)

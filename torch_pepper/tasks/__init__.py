@@ -1,4 +1,5 @@
-"""The thesis's experiments as runnable tasks: ``torch-pepper arm|nao|bukin``.
+"""The commands of ``torch-pepper``: the thesis's experiments (``arm``, ``nao``, ``bukin``) and
+any Gymnasium env (``gym ENV_ID``).
 
 :data:`TASKS` is the registry the command line is built from: per command, its help line,
 its default settings (the numbers of the thesis's setups and the documented choices where
@@ -10,7 +11,7 @@ a module with ``run(cfg, out, *, progress=True, resume=False, logger=None, **opt
 >>> TASKS["bukin"].defaults["variance_floor"]
 1e-12
 >>> sorted(TASKS)
-['arm', 'bukin', 'nao']
+['arm', 'bukin', 'gym', 'nao']
 """
 
 from __future__ import annotations
@@ -23,9 +24,9 @@ from importlib import import_module
 from types import MappingProxyType
 from typing import Any
 
-from ..names import COMPARISON
+from ..names import COMPARISON, FEATURE_KINDS
 
-__all__ = ["TASKS", "COMMON_DEFAULTS", "TaskOption", "TaskSpec", "number_above", "whole_number"]
+__all__ = ["TASKS", "COMMON_DEFAULTS", "TaskOption", "TaskSpec", "number_above", "one_of", "whole_number"]
 
 
 def number_above(low: float) -> Callable[[str], float]:
@@ -68,6 +69,22 @@ def whole_number(low: int) -> Callable[[str], int]:
     return parse
 
 
+def one_of(*choices: str) -> Callable[[str], str]:
+    """A parser of one of ``choices`` (for ``argparse``'s ``type=``).
+
+    >>> one_of("a", "b")("b")
+    'b'
+    """
+
+    def parse(text: str) -> str:
+        if text not in choices:
+            raise argparse.ArgumentTypeError(f"expected one of {', '.join(choices)}, got {text!r}")
+        return text
+
+    parse.__name__ = "one of " + ", ".join(choices)
+    return parse
+
+
 @dataclass(frozen=True)
 class TaskOption:
     """A command-line option only one task has.
@@ -77,6 +94,8 @@ class TaskOption:
         parse: ``str -> value``; raises ``argparse.ArgumentTypeError`` on bad input.
         help: one line for ``--help``.
         metavar: the value's name in ``--help``.
+        positional: True for an argument given without a flag (``torch-pepper gym ENV_ID``);
+            it may be left out only with ``--resume``.
         in_config: True if the value changes results: it then travels in ``RunConfig.extra``
             (and so in ``results.json`` and the checkpoint's configuration); False: it is a
             keyword of the task's ``run`` (e.g. how many worker processes).
@@ -87,10 +106,11 @@ class TaskOption:
     help: str
     in_config: bool
     metavar: str = "X"
+    positional: bool = False
 
     @property
     def flag(self) -> str:
-        return "--" + self.name.replace("_", "-")
+        return self.name if self.positional else "--" + self.name.replace("_", "-")
 
 
 @dataclass(frozen=True)
@@ -101,7 +121,7 @@ class TaskSpec:
         name: the command (``"arm"``), also ``results.json``'s ``"task"``.
         help: one line for ``torch-pepper --help``.
         module: the module whose ``run`` the command calls, imported only then.
-        action_dim: ``d``, the bound of ``--latent-dim``.
+        action_dim: ``d``, the bound of ``--latent-dim`` (None: known once the env is built).
         defaults: the command's defaults of ``algos``, ``trials``, ``iterations``,
             ``rollouts``, ``elites``, ``latent_dim``, ``init_variance`` (rad^2 per parameter),
             ``variance_floor`` and of each of its :attr:`options`.
@@ -111,7 +131,7 @@ class TaskSpec:
     name: str
     help: str
     module: str
-    action_dim: int
+    action_dim: int | None
     defaults: Mapping[str, Any]
     options: tuple[TaskOption, ...] = ()
 
@@ -214,5 +234,35 @@ BUKIN = TaskSpec(
     ),
 )
 
+GYM = TaskSpec(
+    name="gym",
+    help="any Gymnasium env (MuJoCo ones with the [gym] extra), e.g. gym InvertedPendulum-v5",
+    module="torch_pepper.tasks.gym",
+    action_dim=None,
+    # None: derived from the env by torch_pepper.train (latent_dim ceil(d / 2), init_variance
+    # from the action range, elites each algorithm's own, max_steps the env's time limit)
+    defaults=MappingProxyType(dict(
+        algos="pepper", trials=1, iterations=100, rollouts=20, elites=None, latent_dim=None, init_variance=None,
+        variance_floor=1e-6, env_id=None,
+        # Gymnasium's tasks draw random start states: open-loop time features cannot react to them
+        features="observation", max_steps=None, weighting="reps", temperature=None, space=None,
+    )),
+    options=(
+        TaskOption("env_id", str, "the Gymnasium env id", in_config=True, metavar="ENV_ID", positional=True),
+        TaskOption("features", one_of(*FEATURE_KINDS), f"the policy's features: {', '.join(FEATURE_KINDS)} "
+                   "(time: an open-loop movement; observation: linear feedback of the normalised state)",
+                   in_config=True, metavar="F"),
+        TaskOption("max_steps", whole_number(1), "T, steps per episode",
+                   in_config=True, metavar="T"),
+        TaskOption("weighting", one_of("reps", "topk"), "how the EM algorithms weigh rollouts: reps (returns of "
+                   "any sign) or topk (the thesis's; rewards >= 0 or --temperature)", in_config=True, metavar="W"),
+        TaskOption("temperature", number_above(0.0), "lambda of the reward transform exp(lambda r) of --weighting "
+                   "topk", in_config=True, metavar="LAMBDA"),
+        TaskOption("space", one_of("action", "parameter"), "where EM fits its exploration: parameter (each "
+                   "rollout's Theta; default with observation features) or action (every step's action)",
+                   in_config=True, metavar="S"),
+    ),
+)
+
 #: Every command, by name.
-TASKS: Mapping[str, TaskSpec] = MappingProxyType({t.name: t for t in (ARM, NAO, BUKIN)})
+TASKS: Mapping[str, TaskSpec] = MappingProxyType({t.name: t for t in (ARM, NAO, BUKIN, GYM)})

@@ -1,0 +1,431 @@
+"""PePPER (and every other algorithm of the registry) on any TorchRL env: :func:`train`.
+
+The env is wrapped with the feature transforms (:mod:`torch_pepper.envs.features`) and a
+``StepCounter`` that ends every episode after ``T`` steps; :class:`EnvEpisodes` plays a
+search's parameters ``Theta`` (``(*B, H, d, p)``, one matrix per rollout) on it, one pass per
+env batch, and returns the aligned episodes ``[*B, H, T]`` with the steps after each
+episode's end masked (``("next", "done")``); the runner does the rest (iterations,
+evaluation of the mean policy, ``results.json``, checkpoints and resume, progress, logging).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+from torchrl.data import Bounded
+from torchrl.envs import EnvBase, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from .envs.features import (
+    FEATURE_KINDS,
+    ObservationFeatures,
+    RunningMoments,
+    TimeFeatures,
+    feature_transform,
+    find_transform,
+    statistics,
+)
+from .functional import valid_mask
+from .policies import THETA_KEY
+from .runner import IterationHook, RunConfig, Task, run_task
+
+__all__ = ["EnvEpisodes", "train"]
+
+#: The initial exploration's action standard deviation, as a fraction of each action
+#: dimension's half range (of 1 for unbounded actions): 0.5, a quarter of the range, as
+#: pycma advises for CMA-ES's sigma0 (a quarter of the search domain's width). See
+#: :func:`default_init_variance`.
+ACTION_SPREAD = 0.5
+
+
+def _flat_batch(env: EnvBase) -> int:
+    if len(env.batch_size) > 1:
+        raise ValueError(f"make_env() returned an env with batch size {tuple(env.batch_size)}; train takes an "
+                         "unbatched env or one batch dim of parallel copies, e.g. GymEnv(..., num_envs=n)")
+    return env.batch_size.numel()
+
+
+def _gym_spec(env: EnvBase):
+    """The Gymnasium ``EnvSpec`` behind a torchrl Gym wrapper (or its vector env), else None."""
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    gym_env = getattr(env, "_env", None)
+    return getattr(gym_env, "spec", None) or getattr(getattr(gym_env, "envs", [None])[0], "spec", None)
+
+
+def _episode_length(env: EnvBase) -> int | None:
+    """The env's own time limit: a ``StepCounter``'s ``max_steps`` in its transforms, or a
+    Gymnasium env's ``max_episode_steps``; None if it has neither."""
+    counter = find_transform(env, StepCounter)
+    if counter is not None and counter.max_steps is not None:
+        return int(counter.max_steps)
+    steps = getattr(_gym_spec(env), "max_episode_steps", None)
+    return int(steps) if steps else None
+
+
+def _env_name(env: EnvBase) -> str:
+    """The Gymnasium id, or the class name of the innermost env."""
+    base = env
+    while isinstance(base, TransformedEnv):
+        base = base.base_env
+    return getattr(_gym_spec(env), "id", None) or type(base).__name__
+
+
+def _action_bounds(env: EnvBase, dtype: torch.dtype) -> tuple[Tensor, Tensor] | None:
+    spec = env.action_spec
+    if isinstance(spec, Bounded):
+        d = spec.shape[-1]
+        low, high = spec.space.low.reshape(-1, d)[0].to(dtype), spec.space.high.reshape(-1, d)[0].to(dtype)
+        if torch.isfinite(low).all() and torch.isfinite(high).all():
+            return low, high
+    return None
+
+
+class EnvEpisodes:
+    """Plays one parameter matrix per rollout on a TorchRL env, ``a_t = Theta phi_t``.
+
+    Args:
+        rollout_env, eval_env: featured envs (``"features"`` in every step) of batch ``()`` or
+            ``(n,)``; the mean policy is played on ``eval_env`` (under torchrl's
+            ``ExplorationType.DETERMINISTIC``, as the runner evaluates), the rollouts on
+            ``rollout_env``. Rows are played ``n`` at a time; a last, partial pass is padded.
+        max_steps: ``T``; a pass stops once every real row's episode has ended.
+        groups: ``B``, the learners: each keeps its own observation statistics.
+        seed: every pass first seeds the env with ``seed`` plus the pass count (restored
+            with :meth:`state_dict`), so a resumed run plays the same episodes.
+        dtype: of the features, actions and ``Theta`` the episodes return.
+
+    ``episode(theta)``: ``theta`` ``(*B, H, d, p)`` -> TensorDict ``[*B, H, T]`` with
+    ``"features"``, ``"action"`` (``Theta phi``, before the env's action bounds clip it),
+    ``("next", "reward")``, ``("next", "done")`` (True from each episode's last step on),
+    ``("exploration", "theta")`` (the rollout's ``Theta``) and the raw observations the
+    features read. Afterwards the observations of the valid steps
+    are folded into each learner's statistics (:class:`ObservationFeatures`): the features
+    stay frozen within every call.
+    """
+
+    def __init__(self, rollout_env: EnvBase, eval_env: EnvBase, *, max_steps: int, groups: int, seed: int,
+                 dtype: torch.dtype = torch.float64) -> None:
+        self.envs = {"rollout": rollout_env, "eval": eval_env}
+        for env in self.envs.values():
+            env.observation_spec  # builds the transforms' specs: ObservationFeatures learns its dims there
+        self.max_steps, self.groups, self.seed, self.dtype = int(max_steps), int(groups), int(seed), dtype
+        self.observation = {k: find_transform(e, ObservationFeatures) for k, e in self.envs.items()}
+        obs = self.observation["rollout"]
+        self.moments = None if obs is None else RunningMoments(obs.obs_dim, (self.groups,))
+        self.bounds = _action_bounds(rollout_env, dtype)
+        self.passes = 0
+
+    def restart(self) -> None:
+        """Forget the statistics and the pass count: a new algorithm starts as the first did."""
+        self.passes = 0
+        if self.moments is not None:
+            self.moments = RunningMoments(self.moments.mean.shape[-1], (self.groups,))
+
+    def state_dict(self) -> dict:
+        return {"passes": self.passes, "moments": None if self.moments is None else self.moments.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.passes = state["passes"]
+        if self.moments is not None:
+            self.moments.load_state_dict(state["moments"])
+
+    @torch.no_grad()
+    def episode(self, theta: Tensor) -> TensorDictBase:
+        lead, (d, p) = theta.shape[:-2], theta.shape[-2:]
+        rows = theta.reshape(-1, d, p).to(self.dtype)
+        N = rows.shape[0]
+        if N % self.groups:
+            raise ValueError(f"theta of shape {tuple(theta.shape)} does not split into {self.groups} learners")
+        learner = torch.arange(self.groups).repeat_interleave(N // self.groups)
+        which = "eval" if exploration_type() == ExplorationType.DETERMINISTIC else "rollout"
+        env = self.envs[which]
+        n = _flat_batch(env)
+        parts = []
+        for start in range(0, N, n):
+            idx = torch.arange(start, min(start + n, N))
+            pad = idx[-1:].expand(n - idx.numel())  # a partial last pass repeats its last row
+            parts.append(self._play(env, which, rows[torch.cat([idx, pad])], learner[torch.cat([idx, pad])], idx.numel()))
+        td = torch.cat(parts, 0)[:N].reshape(*lead, self.max_steps)
+        self._fold(td)
+        # each rollout's Theta, held for its episode: a view, no copy per step
+        td.set(THETA_KEY, rows.reshape(*lead, 1, d, p).expand(*lead, self.max_steps, d, p))
+        return td
+
+    def _play(self, env: EnvBase, which: str, theta: Tensor, learner: Tensor, real: int) -> TensorDictBase:
+        """One pass: ``theta`` ``(n, d, p)`` on the ``n`` env rows -> ``[n, T]``."""
+        n, T = theta.shape[0], self.max_steps
+        obs = self.observation[which]
+        if obs is not None and self.moments is not None:
+            loc, scale = statistics(self.moments)
+            shape = (*env.batch_size, obs.obs_dim)
+            obs.set_statistics(loc[learner].reshape(shape), scale[learner].reshape(shape))
+        try:
+            env.set_seed(self.seed + self.passes)
+        except NotImplementedError:  # an env without seeding: its own randomness decides
+            pass
+        self.passes += 1
+        keys = ["features", ("next", "reward"), ("next", "done")] + (list(obs.in_keys) if obs is not None else [])
+        td = env.reset()
+        ended = torch.arange(n) >= real  # padded rows never hold the pass up
+        steps = []
+        action_shape, action_dtype = env.action_spec.shape, env.action_spec.dtype
+        for _ in range(T):
+            phi = td.get("features").reshape(n, -1).to(self.dtype)
+            a = (theta @ phi.unsqueeze(-1)).squeeze(-1)  # (n, d)
+            if self.bounds is not None:
+                a = torch.minimum(torch.maximum(a, self.bounds[0]), self.bounds[1])
+            td.set("action", a.reshape(action_shape).to(action_dtype))
+            td, following = env.step_and_maybe_reset(td)
+            steps.append(td.select(*keys).reshape(n))
+            ended |= td.get(("next", "done")).reshape(n)
+            if bool(ended.all()):
+                break
+            td = following
+        out = torch.stack(steps, 1).contiguous()  # [n, t]
+        if out.shape[1] < T:  # every episode ended: the rest is padding, done from here on
+            pad = out[:, -1:].expand(n, T - out.shape[1]).clone().zero_()
+            pad.set(("next", "done"), torch.ones_like(pad.get(("next", "done"))))
+            out = torch.cat([out, pad], 1)
+        done = out.get(("next", "done"))  # (n, T, 1): an episode's end, and every step after it
+        out.set(("next", "done"), done.to(torch.long).cumsum(1) > 0)  # (the env's reset rows are not ours)
+        phi = out.get("features").to(self.dtype)
+        out.set("features", phi)
+        out.set("action", (theta.unsqueeze(1) @ phi.unsqueeze(-1)).squeeze(-1))  # Theta phi, unclipped
+        out.set(("next", "reward"), out.get(("next", "reward")).to(self.dtype))
+        return out
+
+    def _fold(self, td: TensorDictBase) -> None:
+        obs = self.observation["rollout"]
+        if obs is None or self.moments is None:
+            return
+        td = td.select(("next", "done"), *obs.in_keys).reshape(self.groups, -1)  # [B, H T]
+        mask = valid_mask(td.get(("next", "done")).reshape(self.groups, -1, self.max_steps)).reshape(self.groups, -1)
+        self.moments.update(obs.observations(td), mask)
+
+
+class _EnvState(IterationHook):
+    """Checkpoints the episodes' statistics and seeds with the run, and restarts them for
+    every algorithm; keeps each algorithm's final mean policy and statistics."""
+
+    def __init__(self, episodes: EnvEpisodes) -> None:
+        self.episodes = episodes
+        self.policies: dict[str, dict] = {}
+
+    def start(self, algo: str) -> None:
+        self.episodes.restart()
+
+    def __call__(self, algo, iteration, search, td) -> None:
+        moments = self.episodes.moments
+        loc, scale = statistics(moments) if moments is not None else (None, None)
+        self.policies[algo] = {"iteration": iteration, "mean": search.mean.detach().cpu().clone(),
+                               "loc": loc, "scale": scale}
+
+    def state_dict(self) -> dict:
+        return {"episodes": self.episodes.state_dict(), "policies": self.policies}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.episodes.load_state_dict(state["episodes"])
+        self.policies = state["policies"]
+
+
+def default_init_variance(env: EnvBase, features: Callable[[], Tensor], bounds: tuple[Tensor, Tensor] | None) -> float:
+    """``s0`` such that the first rollouts' actions spread a quarter of the action range:
+    ``s0 |phi|^2 = (ACTION_SPREAD * half range)^2`` averaged over the action dims (half range
+    1 for unbounded actions), ``|phi|^2`` the features' mean squared norm."""
+    half = 1.0 if bounds is None else float(((bounds[1] - bounds[0]) / 2).pow(2).mean().sqrt())
+    return (ACTION_SPREAD * half) ** 2 / float(features())
+
+
+def _mean_square_norm(kind: str, time: TimeFeatures | None, obs_dim: int) -> float:
+    """Mean ``|phi|^2`` of the features: the time features' over ``1..T``, one per
+    normalised observation dim (unit variance), one for the constant."""
+    total = 0.0
+    if time is not None:
+        phi = time.basis(torch.arange(1, time.max_steps + 1))
+        total += float((phi * phi).sum(-1).mean())
+    if "observation" in kind:
+        total += obs_dim + 1
+    return total
+
+
+def _takes_num_envs(make_env: Callable[..., EnvBase]) -> bool:
+    try:
+        return "num_envs" in inspect.signature(make_env).parameters
+    except (TypeError, ValueError):  # a builtin or C callable: no signature to read
+        return False
+
+
+def _make(make_env: Callable[..., EnvBase], num_envs: int | None = None) -> EnvBase:
+    env = make_env() if num_envs is None else make_env(num_envs=num_envs)
+    if not isinstance(env, EnvBase):
+        raise TypeError(f"make_env() must return a torchrl EnvBase (e.g. torchrl.envs.GymEnv(...)), got {type(env).__name__}")
+    return env
+
+
+def _build_envs(make_env: Callable[..., EnvBase], trials: int, rollouts: int) -> tuple[EnvBase, EnvBase, EnvBase]:
+    """The rollout env, the evaluation env (possibly the same) and the first env made (to read
+    the env's name and time limit from): batched as asked where ``make_env`` takes
+    ``num_envs``, else as it comes (an unbatched env: ``SerialEnv`` copies)."""
+    if _takes_num_envs(make_env):
+        env = _make(make_env, trials * rollouts)
+        return env, (env if trials == trials * rollouts else _make(make_env, trials)), env
+    env = _make(make_env)
+    if env.batch_size:
+        return env, env, env  # the evaluation pads its rows to the env's batch
+    copies = SerialEnv(rollouts, make_env) if rollouts > 1 else env
+    evaluation = env if trials == 1 else SerialEnv(trials, make_env)
+    return copies, evaluation, env
+
+
+def train(
+    make_env: Callable[..., EnvBase],
+    algorithm: str | Sequence[str] = "pepper",
+    features: str = "time",
+    *,
+    iterations: int = 100,
+    rollouts: int = 20,
+    elites: int | None = None,
+    trials: int = 1,
+    seed: int = 0,
+    out: str | Path | None = None,
+    max_steps: int | None = None,
+    num_features: int | None = None,
+    observation_keys: Sequence | None = None,
+    latent_dim: int | str | None = None,
+    init_variance: float | None = None,
+    weighting: str = "reps",
+    temperature: float | None = None,
+    space: str | None = None,
+    variance_floor: float = 1e-6,
+    estep: str = "new-mean",
+    device: str = "cpu",
+    resume: bool = False,
+    progress: bool = True,
+    logger=None,
+    checkpoint_every: float = 2.0,
+    extra: dict | None = None,
+) -> dict:
+    """Learn a policy ``a_t = Theta phi_t`` on the env ``make_env()`` returns.
+
+    Args:
+        make_env: returns a torchrl ``EnvBase`` with continuous actions ``(*batch, d)``:
+            unbatched (then ``rollouts`` copies are stepped side by side in a torchrl
+            ``SerialEnv``, and ``trials`` copies evaluate the mean policies) or with one batch
+            dim of parallel copies (e.g. ``GymEnv(name, num_envs=n)``: rows are played ``n``
+            at a time, and the evaluation pads its ``trials`` rows to ``n``). If ``make_env``
+            takes a ``num_envs`` keyword, it is asked for ``trials x rollouts`` rows for the
+            rollouts (one pass per iteration) and ``trials`` for the evaluation.
+        algorithm: a name of :data:`torch_pepper.names.ALGORITHMS`, or several.
+        features: ``"time"`` (open loop: a movement over the episode), ``"observation"``
+            (feedback: a linear policy of the normalised state), ``"time+observation"``.
+        iterations, rollouts, trials, seed: as on the command line (``trials`` independent
+            learners, batched).
+        elites: how many of the best rollouts an update uses; None: each algorithm's own
+            default (REPS: all; top-k: half; CMA-ES: pycma's ``popsize // 2``).
+        out: folder of ``results.json``, ``checkpoint.pt`` and ``policies.pt`` (each
+            algorithm's final mean policies ``(trials, d, p)`` with their observation
+            statistics); None: nothing is kept on disk.
+        max_steps: ``T``; default the env's own time limit (a ``StepCounter`` or a Gymnasium
+            ``max_episode_steps``). Episodes end at ``T`` or earlier, when the env says done.
+        num_features, observation_keys: of the feature transforms
+            (:func:`~torch_pepper.envs.feature_transform`).
+        latent_dim: PePPER's ``n``; default ``ceil(d / 2)``.
+        init_variance: ``s0`` per parameter; default :func:`default_init_variance` (the
+            first actions' standard deviation is a quarter of the action range).
+        weighting: ``"reps"`` (default: episode-based REPS, KL bound 1, returns of any sign
+            and scale, no setting to choose) or ``"topk"`` (the thesis's: the best rollouts
+            by reward-to-go; the rewards must be ``>= 0``, or pass ``temperature=lambda`` for
+            the exponential transform ``exp(lambda (r - max r))``). ``pepper-adaptive`` and
+            CMA-ES keep their own weighting.
+        space: where the EM algorithms fit their exploration: ``"parameter"`` (each rollout's
+            ``Theta``; the default with observation features, which differ from rollout to
+            rollout) or ``"action"`` (every step's action, the thesis's; the default with time
+            features alone, which every rollout shares).
+        resume: continue the run in ``out`` (same settings).
+        progress, logger, checkpoint_every, device, variance_floor, estep: as on the command line.
+        extra: more entries for the run's configuration (``results.json``'s ``"config"``).
+
+    Returns:
+        the ``results.json`` dict: ``{"task", "config", "algorithms": {NAME: {"return_mean":
+        [...], "return_std": [...], "length_mean": [...], "final": {...}, ...}}}``, index 0 =
+        the initial mean policy.
+    """
+    if features not in FEATURE_KINDS:
+        raise ValueError(f"features must be one of {', '.join(FEATURE_KINDS)}, got {features!r}")
+    if weighting not in ("reps", "topk"):
+        raise ValueError(f"weighting must be 'reps' or 'topk', got {weighting!r}")
+    if weighting == "reps" and temperature is not None:
+        raise ValueError("temperature is the exponential transform of weighting='topk'; REPS chooses its own: "
+                         "pass weighting='topk' with it, or drop it")
+    space = ("parameter" if "observation" in features else "action") if space is None else space
+    if space not in ("action", "parameter"):
+        raise ValueError(f"space must be 'action' or 'parameter', got {space!r}")
+    algos = [algorithm] if isinstance(algorithm, str) else list(algorithm)
+    for name, value in (("trials", trials), ("rollouts", rollouts)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a whole number >= 1, got {value!r}")
+    env, eval_base, first = _build_envs(make_env, trials, rollouts)
+    T = max_steps if max_steps is not None else _episode_length(first)
+    if T is None:
+        raise ValueError("the env has no time limit of its own: pass max_steps=T (the episode length)")
+    if isinstance(T, bool) or not isinstance(T, int) or T < 1:
+        raise ValueError(f"max_steps must be a whole number >= 1, got {T!r}")
+    name = _env_name(first)
+    if first is not env and first is not eval_base:
+        first.close(raise_if_closed=False)
+    for e in (env, eval_base):
+        _flat_batch(e)  # refuses more than one batch dim
+    transform = dict(max_steps=T, num_features=num_features, observation_keys=observation_keys)
+    rollout_env = TransformedEnv(env, feature_transform(features, **transform), auto_unwrap=False)
+    eval_env = rollout_env if eval_base is env else TransformedEnv(eval_base, feature_transform(features, **transform), auto_unwrap=False)
+    action_spec = rollout_env.action_spec
+    if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
+        raise ValueError(f"train needs continuous actions; {name} has {type(action_spec).__name__} actions of dtype {action_spec.dtype}")
+    d = action_spec.shape[-1]
+    p = rollout_env.observation_spec["features"].shape[-1]
+    episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=trials, seed=seed)
+    obs = episodes.observation["rollout"]
+    if init_variance is None:
+        time = find_transform(rollout_env, TimeFeatures)
+        init_variance = default_init_variance(rollout_env, lambda: _mean_square_norm(features, time, obs.obs_dim if obs else 0),
+                                              episodes.bounds)
+    latent_dim = math.ceil(d / 2) if latent_dim is None else latent_dim
+    cfg = RunConfig(
+        algos=algos, trials=trials, iterations=iterations, rollouts=rollouts, elites=elites, latent_dim=latent_dim,
+        init_variance=init_variance, seed=seed, device=device, variance_floor=variance_floor,
+        checkpoint_every=checkpoint_every, estep=estep,
+        extra={"env": name, "features": features, "max_steps": T, "feature_dim": p, "weighting": weighting,
+               "temperature": temperature, "space": space, **(extra or {})},
+    )
+    if isinstance(cfg.latent_dim, int) and cfg.latent_dim > d:
+        raise ValueError(f"latent_dim {cfg.latent_dim} exceeds the env's {d} action dims; give 1 to {d} or 'auto'")
+    hook = _EnvState(episodes)
+    task = Task(name=name, env=episodes, action_dim=d, feature_dim=p, metrics=_metrics, temperature=temperature,
+                on_iteration=hook, dtype=torch.float64, weighting=weighting, space=space)
+    with tempfile.TemporaryDirectory(prefix="torch-pepper-") as scratch:
+        folder = Path(scratch if out is None else out)
+        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            results = run_task(task, cfg, folder, progress=progress, logger=logger, resume=resume)
+        finally:
+            for e in {id(x): x for x in (rollout_env, eval_env)}.values():
+                e.close(raise_if_closed=False)
+        if out is not None:
+            from .storage import atomic_save
+
+            policies = {a: dict(v, features=features, max_steps=T, env=name) for a, v in hook.policies.items()}
+            atomic_save(lambda path: torch.save(policies, path), folder / "policies.pt")
+    return results
+
+
+def _metrics(td: TensorDictBase, search) -> dict[str, Tensor]:
+    """The mean policy's episode length (steps before the env said done, or ``T``)."""
+    return {"length": valid_mask(td.get(("next", "done")).squeeze(-1)).sum(-1)[..., 0].to(torch.float64)}
