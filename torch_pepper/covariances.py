@@ -59,7 +59,8 @@ class PoWERCovariance:
         """The closed-form new covariance from an ``EMBatch`` (None: the kind stays fixed).
 
         ``e``: ``(*B, k, d, p)`` exploration ``Theta_h - M_old`` (None unless
-        :attr:`needs_theta`); ``M_new``: ``(*B, d, p)``.
+        :attr:`needs_theta`); ``M_new``: ``(*B, d, p)``. Per-parameter kinds keep the old
+        exploration of the features no weighted sample excited (``batch.excited()``).
         """
         raise NotImplementedError
 
@@ -90,11 +91,17 @@ class DiagonalCovariance(PoWERCovariance):
         return _independent(loc, ((features * features).unsqueeze(-2) * view(policy.var)).sum(-1))
 
     def update(self, policy, batch, e, M_new, floor):
-        return F.power_diagonal_update(e, batch.rollout_weight, floor=floor)  # diag of (2.17)
+        var = F.power_diagonal_update(e, batch.rollout_weight, floor=floor)  # diag of (2.17)
+        excited = batch.excited()  # (*B, p)
+        if bool(excited.all()):
+            return var
+        return torch.where(excited.unsqueeze(-2), var, policy.var.detach())  # unexcited: the old variances
 
     def log_likelihood(self, policy, batch, e):
         var = policy.var.unsqueeze(-3)  # (*B, 1, d, p)
-        ll = -0.5 * (torch.log(var) + e * e / var).sum((-1, -2))  # log N(e_h; 0, diag var) + const: (*B, k)
+        terms = -0.5 * (torch.log(var) + e * e / var)  # log N(e_hij; 0, var_ij) + const: (*B, k, d, p)
+        excited = batch.excited()[..., None, None, :]  # unexcited features are held: not scored
+        ll = torch.where(excited, terms, torch.zeros_like(terms)).sum((-1, -2))  # (*B, k)
         return (batch.rollout_weight * ll).sum(-1)
 
     def exploration_variance(self, policy):
@@ -135,10 +142,28 @@ class FullCovariance(PoWERCovariance):
         return _independent(loc, torch.einsum("...p,...ipq,...q->...i", features, view(policy.Sigma), features))
 
     def update(self, policy, batch, e, M_new, floor):
-        return F.power_full_update(e, batch.rollout_weight, floor=floor)
+        Sigma = F.power_full_update(e, batch.rollout_weight, floor=floor)  # (*B, d, p, p)
+        excited = batch.excited()  # (*B, p)
+        if bool(excited.all()):
+            return Sigma
+        # unexcited features keep their old block, uncorrelated with the excited ones: both
+        # blocks are positive definite, so the whole is
+        ex = excited[..., None, :]  # (*B, 1, p)
+        pair = ex.unsqueeze(-1) & ex.unsqueeze(-2)  # (*B, 1, p, p)
+        held = (~ex).unsqueeze(-1) & (~ex).unsqueeze(-2)
+        old = torch.where(held, policy.Sigma.detach(), torch.zeros_like(Sigma))
+        return torch.where(pair, Sigma, old)
 
     def log_likelihood(self, policy, batch, e):
-        ll = F.gaussian_log_likelihood(e, policy.Sigma.unsqueeze(-4)).sum(-1)  # (*B, k)
+        Sigma = policy.Sigma.unsqueeze(-4)  # (*B, 1, d, p, p)
+        excited = batch.excited()
+        if not bool(excited.all()):  # the marginal of the excited features (the held ones are not scored)
+            ex = excited[..., None, None, :]  # (*B, 1, 1, p)
+            pair = ex.unsqueeze(-1) & ex.unsqueeze(-2)
+            eye = torch.eye(Sigma.shape[-1], dtype=Sigma.dtype, device=Sigma.device)
+            Sigma = torch.where(pair, Sigma, torch.where((~ex).unsqueeze(-1) & (eye > 0), eye, 0.0))
+            e = torch.where(ex, e, torch.zeros_like(e))
+        ll = F.gaussian_log_likelihood(e, Sigma).sum(-1)  # (*B, k)
         return (batch.rollout_weight * ll).sum(-1)
 
     def exploration_variance(self, policy):

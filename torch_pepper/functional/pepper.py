@@ -37,26 +37,124 @@ def feature_weights(Q: Tensor, phi: Tensor) -> tuple[Tensor, Tensor]:
     return w, phi_sq
 
 
-def mean_update(a: Tensor, phi: Tensor, Q: Tensor) -> Tensor:
+#: A feature axis ``j`` is unexcited when ``B_jj < EXCITATION_THRESHOLD * max_k B_kk``
+#: (:func:`feature_excitation`). The thesis's arm (19 bumps, centres 1..55, variance 3, over
+#: 50 steps) measures at least 5.7e-7 (its last bump, centre 55, at its reward-to-go weight),
+#: about 60x above; a bump whose centre lies ~3 spacings beyond every reached step (values
+#: ~exp(-10) of the others', squared) falls below it.
+EXCITATION_THRESHOLD = 1e-8
+#: The smallest eigenvalue of the unit-diagonal normal equations the exact solve accepts; the
+#: thesis's arm measures at least 5.3e-3 (about 50x above); a duplicated feature (or a
+#: scaled copy of one) gives ~0, below 1e-6 in float32.
+COLLINEARITY_THRESHOLD = 1e-4
+
+
+def _relative_excitation(w: Tensor, phi: Tensor) -> Tensor:
+    """``B_jj / max_k B_kk`` from ``w: (*B, N)``, ``phi: (*B, N, p)`` (``B_jj = sum w phi_j^2``) -> ``(*B, p)``."""
+    b = (w.unsqueeze(-1) * phi * phi).sum(-2)  # diag(sum w phi phi^T), without the p x p product
+    top = b.amax(-1, keepdim=True)
+    return b / torch.where(top > 0, top, torch.ones_like(top))
+
+
+def feature_excitation(phi: Tensor, Q: Tensor) -> Tensor:
+    """Each feature's relative excitation ``B_jj / max_k B_kk`` in the mean update's normal
+    equations ``B = sum w phi phi^T`` (3.16), ``w = Q / |phi|^2``: how much the weighted,
+    valid samples of this update carry feature ``j``, relative to the best-carried feature.
+
+    Args:
+        phi: ``(*B, N, p)``; Q: ``(*B, N)`` weights ``>= 0`` (0 on masked steps).
+
+    Returns:
+        ``(*B, p)`` in ``[0, 1]``.
+
+    >>> phi = torch.tensor([[1.0, 0.0], [1.0, 0.0]])  # feature 1 never reached
+    >>> feature_excitation(phi, torch.ones(2))
+    tensor([1., 0.])
+    """
+    return _relative_excitation(feature_weights(Q, phi)[0], phi)
+
+
+def excited_features(phi: Tensor, Q: Tensor) -> Tensor:
+    """``feature_excitation(phi, Q) >= EXCITATION_THRESHOLD``: ``(*B, p)`` bool, the feature
+    axes this update's samples determine (the others keep their old mean and, for PoWER's
+    per-parameter covariances, their old exploration).
+
+    >>> excited_features(torch.tensor([[1.0, 1e-6], [1.0, 0.0]]), torch.ones(2))
+    tensor([ True, False])
+    """
+    return feature_excitation(phi, Q) >= EXCITATION_THRESHOLD
+
+
+def mean_update(a: Tensor, phi: Tensor, Q: Tensor, M_old: Tensor | None = None) -> Tensor:
     """Basis-weighted mean, Eq. (3.16) (PePPER and PoWER alike; independent of W and D):
 
     ``M' = [sum w a phi^T] [sum w phi phi^T]^-1``, ``w = Q / |phi|^2``.
 
     It maximises ``sum Q log N(a; M phi, |phi|^2 Sigma)`` over ``M`` for any fixed ``Sigma``.
 
+    Unexcited directions (beyond the thesis). The normal equations ``M B = A`` determine
+    ``M`` only along the feature directions the weighted, valid samples excite: episodes that
+    end early never reach the steps of late time features, whose columns of ``B`` are then 0
+    (a singular ``B``, NaN from the solve) or carried by the tails of the Gaussians alone
+    (``exp(-10)`` of the other features' values, so that least squares amplifies the
+    residuals of the reached steps into huge entries of those columns). The rule:
+
+    1. Axes: feature ``j`` is unexcited when its relative excitation
+       ``B_jj / max_k B_kk`` (:func:`feature_excitation`) is below
+       :data:`EXCITATION_THRESHOLD` (1e-8).
+    2. Directions: the excited block is scaled to unit diagonal (``S B S``,
+       ``S = diag(B_jj^-1/2)``: invariant to each feature's scale and to the weights' scale);
+       its eigen-directions with eigenvalue below :data:`COLLINEARITY_THRESHOLD` (1e-4) are
+       unexcited too (a duplicated feature, collinear tails).
+    3. If no axis and no direction of a learner is unexcited, ``M'`` is the exact solve above,
+       bit for bit (the thesis's arm never leaves this path: its smallest relative excitation
+       is 5.7e-7, its smallest scaled eigenvalue 5.3e-3). Otherwise ``M'`` is the
+       least-squares solution closest to ``M_old``:
+       ``M' = M_old + (A - M_old B) S V_+ diag(1/lambda_+) V_+^T S`` over the kept
+       eigen-pairs ``(lambda_+, V_+)`` of ``S B S``: every unexcited axis keeps its column
+       of ``M_old`` exactly, every unexcited direction its old component; no NaN, no blow-up.
+
     Args:
         a: ``(*B, N, d)`` actions; phi: ``(*B, N, p)`` features; Q: ``(*B, N)`` weights >= 0.
+        M_old: ``(*B, d, p)`` the mean the unexcited directions keep; ``None``: 0 (the
+            minimum-norm least-squares solution there).
 
     Returns:
         ``M'``: ``(*B, d, p)``.
+
+    >>> phi = torch.tensor([[1.0, 0.0], [1.0, 0.0]])  # feature 1 never reached
+    >>> M = mean_update(torch.tensor([[2.0], [4.0]]), phi, torch.ones(2), M_old=torch.tensor([[0.0, 7.0]]))
+    >>> M.round(decimals=4)  # the reached feature: the mean action; the other keeps M_old
+    tensor([[3., 7.]])
     """
     _total_weight(Q)
     w, _ = feature_weights(Q, phi)
     wphi = w.unsqueeze(-1) * phi  # (*B, N, p)
     A = a.transpose(-1, -2) @ wphi  # sum w a phi^T: (*B, d, p)
     B = phi.transpose(-1, -2) @ wphi  # sum w phi phi^T: (*B, p, p), symmetric PSD
-    # M B = A  <=>  B M^T = A^T (B symmetric); a solve, never an inverse
-    return torch.linalg.solve(B, A.transpose(-1, -2)).transpose(-1, -2)
+    p = B.shape[-1]
+    eye = torch.eye(p, dtype=B.dtype, device=B.device)
+    excited = _relative_excitation(w, phi) >= EXCITATION_THRESHOLD  # (*B, p)
+    s = torch.where(excited, torch.diagonal(B, dim1=-2, dim2=-1).clamp_min(torch.finfo(B.dtype).tiny).rsqrt(),
+                    torch.zeros((), dtype=B.dtype, device=B.device))
+    Bs = s.unsqueeze(-1) * B * s.unsqueeze(-2)  # unit diagonal on the excited axes, 0 elsewhere
+    exact = excited.all(-1) & (torch.linalg.cholesky_ex(Bs - COLLINEARITY_THRESHOLD * eye).info == 0)  # (*B,)
+    if bool(exact.all()):
+        # M B = A  <=>  B M^T = A^T (B symmetric); a solve, never an inverse
+        return torch.linalg.solve(B, A.transpose(-1, -2)).transpose(-1, -2)
+    if M_old is None:
+        M_old = torch.zeros_like(A)
+    M_old = M_old.to(A.dtype).expand_as(A)
+    # exact learners: the same solve (batched solves are per matrix); the others solve I
+    B_safe = torch.where(exact[..., None, None], B, eye)
+    M_exact = torch.linalg.solve(B_safe, A.transpose(-1, -2)).transpose(-1, -2)
+    lam, V = torch.linalg.eigh(Bs)  # (*B, p), (*B, p, p)
+    keep = lam > COLLINEARITY_THRESHOLD
+    inv = torch.where(keep, 1.0 / torch.where(keep, lam, torch.ones_like(lam)), torch.zeros_like(lam))
+    Bs_pinv = (V * inv.unsqueeze(-2)) @ V.transpose(-1, -2)  # (S B S)^+ over the kept directions
+    G = A - M_old @ B  # the gradient of the weighted least squares at M_old: (*B, d, p)
+    M_fallback = M_old + ((G * s.unsqueeze(-2)) @ Bs_pinv) * s.unsqueeze(-2)  # M_old + G S (S B S)^+ S
+    return torch.where(exact[..., None, None], M_exact, M_fallback)
 
 
 def pepper_e_step(r: Tensor, W: Tensor, D: Tensor) -> tuple[Tensor, Tensor]:

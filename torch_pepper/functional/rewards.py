@@ -22,10 +22,13 @@ __all__ = [
 def check_rewards(r: Tensor, name: str = "reward") -> None:
     """Raise a ``ValueError`` unless ``r`` is finite and non-negative (EM's improper probabilities).
 
+    The message for negative rewards names both remedies: REPS weighting (signed returns of
+    any scale) and the exponential transform (a temperature matched to the cost scale).
+
     >>> check_rewards(torch.tensor([-1.0]))
     Traceback (most recent call last):
     ...
-    ValueError: reward has negative entries (min -1.0): EM needs rewards >= 0 ...
+    ValueError: reward has negative entries (min -1.0): top-k EM needs rewards >= 0 ...
     """
     if not torch.isfinite(r).all():
         bad = "NaN" if torch.isnan(r).any() else "infinite"
@@ -35,9 +38,12 @@ def check_rewards(r: Tensor, name: str = "reward") -> None:
         )
     if (r < 0).any():
         raise ValueError(
-            f"{name} has negative entries (min {r.min().item():.4g}): EM needs rewards >= 0 "
-            "('improper probabilities'); pass a cost or signed reward through the exponential "
-            "reward transform (temperature=..., Eq. 2.13)"
+            f"{name} has negative entries (min {r.min().item():.4g}): top-k EM needs rewards >= 0 "
+            "('improper probabilities'). For signed rewards either use REPS weighting "
+            "(weighting='reps', the default of torch_pepper.train): it takes returns of any sign "
+            "and scale and chooses its own temperature each update; or the thesis's exponential "
+            "transform exp(lambda * reward) (temperature=lambda, Eq. 2.13), which needs a lambda "
+            "matched to the scale of the costs"
         )
 
 

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
@@ -13,6 +13,8 @@ from torch import Tensor
 from torchrl.objectives import LossModule
 
 from .. import functional as F
+from ..episodes import check_episode_starts
+from ..functional.pepper import excited_features
 from ..policies import THETA_KEY
 from .weighting import make_weighting
 
@@ -30,6 +32,7 @@ class EMBatch:
     :func:`~torch_pepper.functional.reward_scale` -- its REPS weight under REPS);
     ``theta``: ``(*B, k, d, p)`` or None; ``returns``: ``(*B, H)`` every rollout's total
     return (after the reward transform; signed under REPS), for diagnostics.
+    :meth:`excited`: ``(*B, p)`` the features the weighted samples excite.
     """
 
     a: Tensor
@@ -38,6 +41,15 @@ class EMBatch:
     rollout_weight: Tensor
     theta: Tensor | None
     returns: Tensor
+    _excited: Tensor | None = field(default=None, repr=False, compare=False)
+
+    def excited(self) -> Tensor:
+        """``(*B, p)`` bool: the feature axes the weighted, valid samples excite
+        (:func:`~torch_pepper.functional.pepper.excited_features`); the others keep their old
+        mean and, for PoWER's per-parameter covariances, their old exploration."""
+        if self._excited is None:
+            self._excited = excited_features(self.phi, self.Q)
+        return self._excited
 
     def same_content(self, other: EMBatch) -> bool:
         """Whether ``other`` holds exactly the same samples and weights (a clone does)."""
@@ -146,6 +158,7 @@ class _EMLoss(LossModule):
         done: NestedKey = ("next", "done")
         theta: NestedKey = THETA_KEY
         mask: NestedKey = "mask"
+        is_init: NestedKey = "is_init"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -192,8 +205,47 @@ class _EMLoss(LossModule):
                            "('next', 'reward') for every step (see the loss's tensor_keys / set_keys)")
         return td.get(key)
 
+    def _check_episode_starts(self, td: TensorDictBase, done: Tensor | None) -> None:
+        """Refuse rows that do not start an episode, and rows holding several whole episodes."""
+        keys = self.tensor_keys
+        shape = td.batch_size
+        is_init = td.get(keys.is_init, None)
+        if is_init is not None:
+            is_init = is_init.reshape(shape).to(torch.bool)
+            check_episode_starts(is_init, keys.is_init)
+        if done is None:
+            return
+        done = done.reshape(shape).to(torch.bool)
+        if not bool((done.sum(-1) > 1).any()):  # one done per row at most: one episode
+            return
+        after = (done.cumsum(-1) - done.to(torch.long)) > 0  # the steps after the row's first done
+        if is_init is not None:
+            starts = (is_init & after).to(torch.long).cumsum(-1) > 0  # in a later episode
+            several = (starts & done).any(-1)
+        else:  # without is_init: a step that is not done after the first end, then a done
+            resumed = (after & ~done).to(torch.long).cumsum(-1) > 0
+            several = (resumed & done).any(-1)
+        if bool(several.any()):
+            raise ValueError(
+                f"{int(several.sum())} of {several.numel()} rows of the batch hold more than one "
+                "complete episode (an episode ended by done, then another one also ended by done): "
+                "EM takes one episode per row (the steps after the first done are masked). Split the "
+                "batch into one episode per row with torch_pepper.episodes.split_episodes(td); a "
+                "collector with reset_at_each_iter=True and frames_per_batch = the env's batch numel "
+                "x T gives one episode per row when episodes do not end early"
+            )
+
     def prepare(self, td: TensorDictBase) -> EMBatch:
-        """Validate a rollout batch ``[*B, H, T]`` and select its ``k`` best rollouts."""
+        """Validate a rollout batch ``[*B, H, T]`` and select its ``k`` best rollouts.
+
+        Each row ``[h, :]`` must be one episode from its first step: with ``"is_init"`` in the
+        batch, every row must have it True at step 0. The steps after the first
+        ``("next", "done")`` of a row are masked out (a collector's auto-reset remainder of
+        an episode that ended early); a row with a second complete episode is refused
+        (:func:`torch_pepper.episodes.split_episodes` makes one row per episode). Actions,
+        features, rewards and ``Theta`` are cast to the policy's dtype and device (a float64
+        policy learns from float32 data at float64 precision; matching data is used as it is).
+        """
         keys, pol, nb = self.tensor_keys, self.policy, self._nb
         if td.batch_dims != nb + 2 or tuple(td.batch_size[:nb]) != tuple(pol.batch_shape):
             raise ValueError(
@@ -201,19 +253,23 @@ class _EMLoss(LossModule):
                 f"[*B, H, T] with *B = the policy's batch shape {tuple(pol.batch_shape)}"
             )
         H, T = td.batch_size[nb], td.batch_size[nb + 1]
+        dtype, device = pol.M.dtype, pol.M.device
+        cast = lambda x: x.to(dtype=dtype, device=device)  # noqa: E731  (a no-op when they match)
         a, phi = self._require(td, keys.action), self._require(td, keys.features)
         if a.shape[-1] != pol.action_dim or a.dim() != nb + 3:
             raise ValueError(f"action has shape {tuple(a.shape)}; expected [*B, H, T, d={pol.action_dim}]")
         if phi.shape[-1] != pol.feature_dim or phi.dim() != nb + 3:
             raise ValueError(f"features have shape {tuple(phi.shape)}; expected [*B, H, T, p={pol.feature_dim}]")
+        a, phi = cast(a), cast(phi)
         r = self._require(td, keys.reward)
         if r.numel() != td.numel():
             raise ValueError(f"reward must hold one value per step [*B, H, T, 1]; got {tuple(r.shape)}")
-        r = r.reshape(td.batch_size).to(a.dtype)
+        r = cast(r.reshape(td.batch_size))
         done = td.get(keys.done, None)
-        mask = torch.ones_like(r, dtype=torch.bool) if done is None else F.valid_mask(done.reshape(r.shape))
+        self._check_episode_starts(td, done)
+        mask = torch.ones_like(r, dtype=torch.bool) if done is None else F.valid_mask(done.reshape(r.shape).to(device))
         if keys.mask in td.keys(True):
-            mask = mask & td.get(keys.mask).reshape(r.shape)
+            mask = mask & td.get(keys.mask).reshape(r.shape).to(device)
         _check_finite(a, keys.action, mask)
         _check_finite(phi, keys.features, mask)
         theta = td.get(keys.theta, None)
@@ -221,7 +277,7 @@ class _EMLoss(LossModule):
             if tuple(theta.shape) != (*td.batch_size, pol.action_dim, pol.feature_dim):
                 raise ValueError(f"{keys.theta!r} has shape {tuple(theta.shape)}; expected "
                                  f"[*B, H, T, d={pol.action_dim}, p={pol.feature_dim}]")
-            theta = theta[..., 0, :, :].to(a.dtype)  # held for the episode: its first step's
+            theta = cast(theta[..., 0, :, :])  # held for the episode: its first step's
             _check_finite(theta, keys.theta)
         k = H if self.elites is None else self.elites
         if k > H:

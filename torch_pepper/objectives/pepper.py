@@ -83,7 +83,7 @@ class PePPERLoss(_EMLoss):
         pol, batch = self.policy, self.prepare(td)
         a, phi, Q = batch.a, batch.phi, batch.Q
         M_old, W_old, D_old = pol.M.detach(), pol.W.detach(), pol.D.detach()
-        M = F.mean_update(a, phi, Q)  # (3.16)
+        M = F.mean_update(a, phi, Q, M_old)  # (3.16); unexcited directions keep M_old
         c = self.exploration_centre
         centre = M if c == 0 else (1 - c) * M + c * M_old  # where W and D measure exploration from
         M_e = M_old if self._estep_at_old_mean else centre  # the E-step's mean

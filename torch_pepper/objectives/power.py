@@ -41,7 +41,7 @@ class PoWERLoss(_EMLoss):
         pol, batch = self.policy, self.prepare(td)
         kind = pol.kind
         M_old = pol.M.detach().clone()
-        M = F.mean_update(batch.a, batch.phi, batch.Q)  # (3.16)
+        M = F.mean_update(batch.a, batch.phi, batch.Q, M_old)  # (3.16); unexcited directions keep M_old
         e = self._exploration(batch, M_old) if kind.needs_theta else None  # from the OLD mean
         cov = kind.update(pol, batch, e, M, self.variance_floor)  # (2.17), or None: fixed
         self._check_update(M=M, **{kind.attr: cov})
