@@ -214,3 +214,30 @@ def test_power_at_a_large_initial_variance_stays_sampleable_in_float32(cov):
         loss.em_step(env.episode(pol.sample_theta(50, g)))
         C = pol.Sigma if cov == "full" else pol.S
         assert torch.isfinite(C).all() and torch.linalg.cholesky_ex(C).info.eq(0).all()
+
+
+# --------------------------------------------------------------------- rows that are not one episode each
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_rows_not_starting_an_episode_or_holding_two_are_refused_unchanged(name):
+    pol, loss = make(name)
+    td = batch(pol)  # [2, 10, 4]
+    is_init = torch.zeros(*td.batch_size, 1, dtype=torch.bool)
+    is_init[..., 0, :] = True
+    td.set("is_init", is_init)
+    before = snapshot(pol)
+    late = td.clone()
+    late["is_init"][1, 4, 0] = False  # one row begins in the middle of an episode
+    with pytest.raises(ValueError, match="1 of 20 rows.*'is_init' is False at step 0"):
+        loss.em_step(late)
+    two = td.clone()
+    two["next", "done"] = torch.zeros(*td.batch_size, 1, dtype=torch.bool)
+    two["next", "done"][0, 2, 1] = two["next", "done"][0, 2, 3] = True  # steps 0-1, then 2-3
+    two["is_init"][0, 2, 2] = True
+    with pytest.raises(ValueError, match="1 of 20 rows.*more than one complete episode.*split_episodes"):
+        loss.em_step(two)
+    assert_unchanged(pol, before)
+    two["is_init"][0, 2, 2] = False  # a done at 3 inside a masked remainder, without a new start: one episode
+    two["next", "done"][0, 2, 2] = True
+    loss.em_step(two)

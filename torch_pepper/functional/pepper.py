@@ -114,6 +114,13 @@ def mean_update(a: Tensor, phi: Tensor, Q: Tensor, M_old: Tensor | None = None) 
        eigen-pairs ``(lambda_+, V_+)`` of ``S B S``: every unexcited axis keeps its column
        of ``M_old`` exactly, every unexcited direction its old component; no NaN, no blow-up.
 
+    What the rule leaves to the exact solve: a feature excited above the thresholds but far
+    less than the others (relative excitation ~1e-7 to 1e-3: reached only by the last steps
+    of a few rollouts) is fitted as least squares fits it, and can take large values where
+    its feature is small (with early-ending episodes, PoWER's fixed ``power-static``
+    exploration shows it most). A stricter threshold would take the thesis's own arm, whose
+    last bump is excited at 5.7e-7, off the exact update.
+
     Args:
         a: ``(*B, N, d)`` actions; phi: ``(*B, N, p)`` features; Q: ``(*B, N)`` weights >= 0.
         M_old: ``(*B, d, p)`` the mean the unexcited directions keep; ``None``: 0 (the

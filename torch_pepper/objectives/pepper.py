@@ -17,7 +17,9 @@ class PePPERLoss(_EMLoss):
     """PePPER's EM (Alg. 1 with ``noise="isotropic"``, Alg. 2 with ``"diagonal"``).
 
     ``em_step(td)``: M (3.16) first, then the E-step (3.12, 3.13), then W (3.20), then D
-    (3.31) or ``sigma^2`` (3.23). The E-step's mean (``estep``): ``"new-mean"`` (default)
+    (3.31) or ``sigma^2`` (3.23). Feature directions no weighted, valid sample excited (late
+    time features no selected episode reached) keep their old mean
+    (:func:`~torch_pepper.functional.mean_update`). The E-step's mean (``estep``): ``"new-mean"`` (default)
     takes it at the point the exploration is measured from (the centre below: ``M'`` for
     the default ``c = 0``); ``"old-mean"`` at ``M_old``, the order of the thesis's
     pseudo-code.
@@ -39,7 +41,8 @@ class PePPERLoss(_EMLoss):
     vanishes at ``em_step``'s result.
 
     Input: a TensorDict ``[*B, H, T]`` with ``"features"``, ``"action"``,
-    ``("next", "reward")``, ``("next", "done")``.
+    ``("next", "reward")``, ``("next", "done")``, one episode per row from its first step
+    (see :meth:`~torch_pepper.objectives.base._EMLoss.prepare`).
 
     >>> from torch_pepper import PePPERPolicy
     >>> pol = PePPERPolicy(action_dim=3, feature_dim=2, latent_dim=1)

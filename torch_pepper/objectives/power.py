@@ -22,6 +22,11 @@ class PoWERLoss(_EMLoss):
     ``e_h = Theta_h - M_old`` (needs ``("exploration", "theta")``), diagonal or full;
     ``joint``: ``S' = sum w r r^T / sum Q`` with ``r = a - M' phi``.
 
+    A feature no weighted, valid sample excited in this batch (a late time feature that no
+    selected episode reached; :func:`~torch_pepper.functional.mean_update`) keeps its column
+    of ``M``, and under ``diagonal``/``full`` its old variances (``full``: its old block,
+    uncorrelated with the excited features).
+
     ``forward(td)``: ``loss_em`` = minus [``sum Q log N(a; M phi, |phi|^2 I)`` in M (the
     objective of the basis-weighted mean) plus the return-weighted log-likelihood of the
     exploration in the covariance], stationary at ``em_step``'s result on the same batch.
