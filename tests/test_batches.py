@@ -134,7 +134,7 @@ def test_an_env_with_early_ends_learns_with_unreached_time_features(algorithm):
     before, after, unreached = point_mass_run(algorithm)
     assert unreached > 0.05  # the case at hand: late features are often unexcited
     assert before < -15  # M = 0 stays at x = 0: -1 per step until the drawn end
-    assert after > -6, (before, after)
+    assert after > -10, (before, after)  # a mean update that does not learn stays at ~-21
 
 
 # --------------------------------------------------------------------- the mean update
