@@ -20,6 +20,7 @@ _EXPORTS = {
     "PePPERLoss": ".objectives",
     "PoWERLoss": ".objectives",
     "train": ".training",
+    "split_episodes": ".episodes",
 }
 
 __all__ = ["functional", *_EXPORTS]

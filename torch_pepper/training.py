@@ -312,6 +312,7 @@ def train(
     logger=None,
     checkpoint_every: float = 2.0,
     extra: dict | None = None,
+    name: str | None = None,
 ) -> dict:
     """Learn a policy ``a_t = Theta phi_t`` on the env ``make_env()`` returns.
 
@@ -352,6 +353,8 @@ def train(
         resume: continue the run in ``out`` (same settings).
         progress, logger, checkpoint_every, device, variance_floor, estep: as on the command line.
         extra: more entries for the run's configuration (``results.json``'s ``"config"``).
+        name: ``results.json``'s ``"task"`` (a resume checks it); default the env's name
+            (its Gymnasium id, or its class name).
 
     Returns:
         the ``results.json`` dict: ``{"task", "config", "algorithms": {NAME: {"return_mean":
@@ -369,16 +372,16 @@ def train(
     if space not in ("action", "parameter"):
         raise ValueError(f"space must be 'action' or 'parameter', got {space!r}")
     algos = [algorithm] if isinstance(algorithm, str) else list(algorithm)
-    for name, value in (("trials", trials), ("rollouts", rollouts)):
+    for what, value in (("trials", trials), ("rollouts", rollouts)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be a whole number >= 1, got {value!r}")
+            raise ValueError(f"{what} must be a whole number >= 1, got {value!r}")
     env, eval_base, first = _build_envs(make_env, trials, rollouts)
     T = max_steps if max_steps is not None else _episode_length(first)
     if T is None:
         raise ValueError("the env has no time limit of its own: pass max_steps=T (the episode length)")
     if isinstance(T, bool) or not isinstance(T, int) or T < 1:
         raise ValueError(f"max_steps must be a whole number >= 1, got {T!r}")
-    name = _env_name(first)
+    env_name = _env_name(first)
     if first is not env and first is not eval_base:
         first.close(raise_if_closed=False)
     for e in (env, eval_base):
@@ -388,7 +391,7 @@ def train(
     eval_env = rollout_env if eval_base is env else TransformedEnv(eval_base, feature_transform(features, **transform), auto_unwrap=False)
     action_spec = rollout_env.action_spec
     if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
-        raise ValueError(f"train needs continuous actions; {name} has {type(action_spec).__name__} actions of dtype {action_spec.dtype}")
+        raise ValueError(f"train needs continuous actions; {env_name} has {type(action_spec).__name__} actions of dtype {action_spec.dtype}")
     d = action_spec.shape[-1]
     p = rollout_env.observation_spec["features"].shape[-1]
     episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=trials, seed=seed)
@@ -402,13 +405,13 @@ def train(
         algos=algos, trials=trials, iterations=iterations, rollouts=rollouts, elites=elites, latent_dim=latent_dim,
         init_variance=init_variance, seed=seed, device=device, variance_floor=variance_floor,
         checkpoint_every=checkpoint_every, estep=estep,
-        extra={"env": name, "features": features, "max_steps": T, "feature_dim": p, "weighting": weighting,
+        extra={"env": env_name, "features": features, "max_steps": T, "feature_dim": p, "weighting": weighting,
                "temperature": temperature, "space": space, **(extra or {})},
     )
     if isinstance(cfg.latent_dim, int) and cfg.latent_dim > d:
         raise ValueError(f"latent_dim {cfg.latent_dim} exceeds the env's {d} action dims; give 1 to {d} or 'auto'")
     hook = _EnvState(episodes)
-    task = Task(name=name, env=episodes, action_dim=d, feature_dim=p, metrics=_metrics, temperature=temperature,
+    task = Task(name=name or env_name, env=episodes, action_dim=d, feature_dim=p, metrics=_metrics, temperature=temperature,
                 on_iteration=hook, dtype=torch.float64, weighting=weighting, space=space)
     with tempfile.TemporaryDirectory(prefix="torch-pepper-") as scratch:
         folder = Path(scratch if out is None else out)
@@ -421,7 +424,7 @@ def train(
         if out is not None:
             from .storage import atomic_save
 
-            policies = {a: dict(v, features=features, max_steps=T, env=name) for a, v in hook.policies.items()}
+            policies = {a: dict(v, features=features, max_steps=T, env=env_name) for a, v in hook.policies.items()}
             atomic_save(lambda path: torch.save(policies, path), folder / "policies.pt")
     return results
 

@@ -31,10 +31,12 @@ class SeededEnvFactory:
     """An env factory that first seeds torch's global generator: one per collector worker.
 
     Worker processes start from the same RNG state, so an :class:`~torch_pepper.EpisodicActor`
-    without its own generator would draw the same exploration in every worker. Give each
-    worker ``SeededEnvFactory(make_env, seed=i)``: the env is built inside the worker, so the
-    seed lands there (picklable, for ``MultiSyncCollector`` and torchrl's distributed
-    collectors alike).
+    without a seed of its own, which draws from each worker's global generator, would draw
+    the same exploration in every worker. Give each worker ``SeededEnvFactory(make_env,
+    seed=i)``: the env is built inside the worker, so the seed lands there (picklable, for
+    ``MultiSyncCollector`` and torchrl's distributed collectors alike). An
+    ``EpisodicActor(policy, seed=s)`` draws in each worker from ``(s, the worker's torch
+    seed)``, which this factory (or the collector's ``set_seed``) makes reproducible.
     """
 
     def __init__(self, make_env, seed: int) -> None:

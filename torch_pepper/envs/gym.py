@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import warnings
 from typing import Any
 
 from torchrl.envs import EnvBase
 
-from .quiet import silenced_fds
 
 __all__ = ["GymFactory"]
 
@@ -20,9 +21,11 @@ class GymFactory:
     processes of torchrl's ``GymEnv(..., num_envs=n)`` (Gymnasium's ``AsyncVectorEnv``, one
     process per copy) would spend more on inter-process traffic than on physics, and a small
     machine cannot run hundreds of them. The vector env resets a finished copy in the same
-    step (``AutoresetMode.SAME_STEP``, the mode torchrl's wrapper takes). MuJoCo's model
-    compiler warnings (printed by C on stderr, once per copy) and torchrl's INFO lines on
-    the info entries' specs are silenced while the copies are built. Picklable (``SerialEnv``/``ParallelEnv`` workers can call it).
+    step (``AutoresetMode.SAME_STEP``, the mode torchrl's wrapper takes). While the copies
+    are built, MuJoCo's model-compiler warnings (which its C library prints on stderr and
+    appends to a ``MUJOCO_LOG.TXT`` in the working folder, once per copy) become Python
+    warnings, shown once, and torchrl's INFO lines on the info entries' specs are left out.
+    Picklable (``SerialEnv``/``ParallelEnv`` workers can call it).
 
     Args:
         env_id: a Gymnasium id, e.g. ``"HalfCheetah-v5"`` (MuJoCo ones need the ``[gym]`` extra).
@@ -41,7 +44,7 @@ class GymFactory:
         from torchrl.envs import GymWrapper
 
         try:
-            with silenced_fds(2):
+            with _mujoco_warnings_as_python_warnings():
                 env = gym.make_vec(self.env_id, num_envs=num_envs, vectorization_mode="sync",
                                    vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
                                    **self.make_kwargs)
@@ -58,3 +61,19 @@ class GymFactory:
 
     def __repr__(self) -> str:
         return f"GymFactory({self.env_id!r})"
+
+
+@contextlib.contextmanager
+def _mujoco_warnings_as_python_warnings():
+    """MuJoCo's warnings as ``RuntimeWarning`` inside the block (no-op without mujoco)."""
+    try:
+        import mujoco
+    except ModuleNotFoundError:
+        yield
+        return
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2))
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)

@@ -28,6 +28,10 @@ tensor([[6., 5., 3.]])
 from . import latent, pepper, power, reps, rewards
 from .latent import grow_latent_column, latent_column_variances, principal_axes, prune_latent_column
 from .pepper import (
+    COLLINEARITY_THRESHOLD,
+    EXCITATION_THRESHOLD,
+    excited_features,
+    feature_excitation,
     feature_weights,
     gaussian_log_likelihood,
     latent_moments,

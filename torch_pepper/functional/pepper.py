@@ -9,7 +9,11 @@ from torch import Tensor
 from .rewards import _total_weight
 
 __all__ = [
+    "EXCITATION_THRESHOLD",
+    "COLLINEARITY_THRESHOLD",
     "feature_weights",
+    "feature_excitation",
+    "excited_features",
     "mean_update",
     "pepper_e_step",
     "latent_moments",

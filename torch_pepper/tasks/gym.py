@@ -35,7 +35,7 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -
         latent_dim=cfg.latent_dim, init_variance=cfg.init_variance, weighting=x["weighting"],
         temperature=x["temperature"], space=x["space"], variance_floor=cfg.variance_floor, estep=cfg.estep,
         device=cfg.device, resume=resume, progress=progress, logger=logger, checkpoint_every=cfg.checkpoint_every,
-        extra={"env_id": x["env_id"]},
+        extra={"env_id": x["env_id"]}, name="gym",
     )
     plot_curves(results, out / "curves.png", ylabel="return of the mean policy")
     algo = next(iter(results["algorithms"]))

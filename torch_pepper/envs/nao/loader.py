@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import os
 import sys
-
-from ..quiet import silenced_fds
 
 __all__ = ["import_pybullet"]
 
 pybullet = None  # the module, once import_pybullet() has run
+
+
+def _flush_c_stdout() -> None:
+    with contextlib.suppress(Exception):  # no C library reachable: nothing buffered to flush
+        ctypes.CDLL(None).fflush(None)
 
 
 def import_pybullet():
@@ -22,7 +28,30 @@ def import_pybullet():
     global pybullet
     if pybullet is None:
         if "pybullet" not in sys.modules:
-            with silenced_fds(1, 2):
+            with _silenced_fds(1, 2):
                 import pybullet  # noqa: F401
         pybullet = sys.modules["pybullet"]
     return pybullet
+
+
+@contextlib.contextmanager
+def _silenced_fds(*fds: int):
+    """File descriptors ``fds`` point at ``os.devnull`` inside the block (C-level output too)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    _flush_c_stdout()
+    saved = {}
+    for fd in fds:
+        with contextlib.suppress(OSError):  # a closed descriptor prints nothing anyway
+            saved[fd] = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        for fd in saved:
+            os.dup2(devnull, fd)
+        yield
+    finally:
+        _flush_c_stdout()
+        for fd, copy in saved.items():
+            os.dup2(copy, fd)
+            os.close(copy)
+        os.close(devnull)
