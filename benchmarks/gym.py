@@ -100,7 +100,7 @@ def collector(env_id: str, theta: torch.Tensor, loc, scale, steps: int, seed: in
     env = TransformedEnv(GymFactory(env_id)(num_envs=n), feature_transform("observation", max_steps=steps),
                          auto_unwrap=False)
     env.observation_spec
-    find_transform(env, ObservationFeatures).set_statistics(torch.as_tensor(loc).float(), torch.as_tensor(scale).float())
+    find_transform(env, ObservationFeatures).set_statistics(torch.as_tensor(loc), torch.as_tensor(scale))
     spec = env.action_spec
     def act(phi):
         return spec.project((theta @ phi.to(theta.dtype).unsqueeze(-1)).squeeze(-1).to(spec.dtype))

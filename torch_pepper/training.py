@@ -35,6 +35,7 @@ from .envs.features import (
 from .functional import valid_mask
 from .policies import THETA_KEY
 from .runner import IterationHook, RunConfig, Task, run_task
+from .storage import atomic_save
 
 __all__ = ["EnvEpisodes", "train"]
 
@@ -152,7 +153,8 @@ class EnvEpisodes:
         for start in range(0, N, n):
             idx = torch.arange(start, min(start + n, N))
             pad = idx[-1:].expand(n - idx.numel())  # a partial last pass repeats its last row
-            parts.append(self._play(env, which, rows[torch.cat([idx, pad])], learner[torch.cat([idx, pad])], idx.numel()))
+            take = torch.cat([idx, pad])
+            parts.append(self._play(env, which, rows[take], learner[take], idx.numel()))
         td = torch.cat(parts, 0)[:N].reshape(*lead, self.max_steps)
         self._fold(td)
         # each rollout's Theta, held for its episode: a view, no copy per step
@@ -236,12 +238,16 @@ class _EnvState(IterationHook):
         self.policies = state["policies"]
 
 
-def default_init_variance(env: EnvBase, features: Callable[[], Tensor], bounds: tuple[Tensor, Tensor] | None) -> float:
+def default_init_variance(phi_square: float, bounds: tuple[Tensor, Tensor] | None) -> float:
     """``s0`` such that the first rollouts' actions spread a quarter of the action range:
-    ``s0 |phi|^2 = (ACTION_SPREAD * half range)^2`` averaged over the action dims (half range
-    1 for unbounded actions), ``|phi|^2`` the features' mean squared norm."""
+    ``s0 |phi|^2 = (ACTION_SPREAD * half range)^2``, the half range's root mean square over
+    the action dims (1 for unbounded actions), ``phi_square`` the features' mean ``|phi|^2``.
+
+    >>> default_init_variance(5.0, (torch.tensor([-3.0]), torch.tensor([3.0])))
+    0.45
+    """
     half = 1.0 if bounds is None else float(((bounds[1] - bounds[0]) / 2).pow(2).mean().sqrt())
-    return (ACTION_SPREAD * half) ** 2 / float(features())
+    return (ACTION_SPREAD * half) ** 2 / phi_square
 
 
 def _mean_square_norm(kind: str, time: TimeFeatures | None, obs_dim: int) -> float:
@@ -266,7 +272,8 @@ def _takes_num_envs(make_env: Callable[..., EnvBase]) -> bool:
 def _make(make_env: Callable[..., EnvBase], num_envs: int | None = None) -> EnvBase:
     env = make_env() if num_envs is None else make_env(num_envs=num_envs)
     if not isinstance(env, EnvBase):
-        raise TypeError(f"make_env() must return a torchrl EnvBase (e.g. torchrl.envs.GymEnv(...)), got {type(env).__name__}")
+        raise TypeError("make_env() must return a torchrl EnvBase (e.g. torchrl.envs.GymEnv(...)), "
+                        f"got {type(env).__name__}")
     return env
 
 
@@ -376,57 +383,55 @@ def train(
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{what} must be a whole number >= 1, got {value!r}")
     env, eval_base, first = _build_envs(make_env, trials, rollouts)
-    T = max_steps if max_steps is not None else _episode_length(first)
-    if T is None:
-        raise ValueError("the env has no time limit of its own: pass max_steps=T (the episode length)")
-    if isinstance(T, bool) or not isinstance(T, int) or T < 1:
-        raise ValueError(f"max_steps must be a whole number >= 1, got {T!r}")
-    env_name = _env_name(first)
-    if first is not env and first is not eval_base:
-        first.close(raise_if_closed=False)
-    for e in (env, eval_base):
-        _flat_batch(e)  # refuses more than one batch dim
-    transform = dict(max_steps=T, num_features=num_features, observation_keys=observation_keys)
-    rollout_env = TransformedEnv(env, feature_transform(features, **transform), auto_unwrap=False)
-    eval_env = rollout_env if eval_base is env else TransformedEnv(eval_base, feature_transform(features, **transform), auto_unwrap=False)
-    action_spec = rollout_env.action_spec
-    if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
-        raise ValueError(f"train needs continuous actions; {env_name} has {type(action_spec).__name__} actions of dtype {action_spec.dtype}")
-    d = action_spec.shape[-1]
-    p = rollout_env.observation_spec["features"].shape[-1]
-    episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=trials, seed=seed)
-    obs = episodes.observation["rollout"]
-    if init_variance is None:
-        time = find_transform(rollout_env, TimeFeatures)
-        init_variance = default_init_variance(rollout_env, lambda: _mean_square_norm(features, time, obs.obs_dim if obs else 0),
-                                              episodes.bounds)
-    latent_dim = math.ceil(d / 2) if latent_dim is None else latent_dim
-    cfg = RunConfig(
-        algos=algos, trials=trials, iterations=iterations, rollouts=rollouts, elites=elites, latent_dim=latent_dim,
-        init_variance=init_variance, seed=seed, device=device, variance_floor=variance_floor,
-        checkpoint_every=checkpoint_every, estep=estep,
-        extra={"env": env_name, "features": features, "max_steps": T, "feature_dim": p, "weighting": weighting,
-               "temperature": temperature, "space": space, **(extra or {})},
-    )
-    if isinstance(cfg.latent_dim, int) and cfg.latent_dim > d:
-        raise ValueError(f"latent_dim {cfg.latent_dim} exceeds the env's {d} action dims; give 1 to {d} or 'auto'")
-    hook = _EnvState(episodes)
-    task = Task(name=name or env_name, env=episodes, action_dim=d, feature_dim=p, metrics=_metrics, temperature=temperature,
-                on_iteration=hook, dtype=torch.float64, weighting=weighting, space=space)
-    with tempfile.TemporaryDirectory(prefix="torch-pepper-") as scratch:
-        folder = Path(scratch if out is None else out)
-        folder.mkdir(parents=True, exist_ok=True)
-        try:
+    try:
+        T = max_steps if max_steps is not None else _episode_length(first)
+        if T is None:
+            raise ValueError("the env has no time limit of its own: pass max_steps=T (the episode length)")
+        if isinstance(T, bool) or not isinstance(T, int) or T < 1:
+            raise ValueError(f"max_steps must be a whole number >= 1, got {T!r}")
+        env_name = _env_name(first)
+        for e in (env, eval_base):
+            _flat_batch(e)  # refuses more than one batch dim
+        transform = dict(max_steps=T, num_features=num_features, observation_keys=observation_keys)
+        rollout_env = TransformedEnv(env, feature_transform(features, **transform), auto_unwrap=False)
+        eval_env = rollout_env if eval_base is env else TransformedEnv(
+            eval_base, feature_transform(features, **transform), auto_unwrap=False)
+        action_spec = rollout_env.action_spec
+        if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
+            raise ValueError(f"train needs continuous actions; {env_name} has {type(action_spec).__name__} "
+                             f"actions of dtype {action_spec.dtype}")
+        d = action_spec.shape[-1]
+        p = rollout_env.observation_spec["features"].shape[-1]
+        episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=trials, seed=seed)
+        obs = episodes.observation["rollout"]
+        if init_variance is None:
+            time = find_transform(rollout_env, TimeFeatures)
+            phi_square = _mean_square_norm(features, time, obs.obs_dim if obs else 0)
+            init_variance = default_init_variance(phi_square, episodes.bounds)
+        latent_dim = math.ceil(d / 2) if latent_dim is None else latent_dim
+        cfg = RunConfig(
+            algos=algos, trials=trials, iterations=iterations, rollouts=rollouts, elites=elites, latent_dim=latent_dim,
+            init_variance=init_variance, seed=seed, device=device, variance_floor=variance_floor,
+            checkpoint_every=checkpoint_every, estep=estep,
+            extra={"env": env_name, "features": features, "max_steps": T, "feature_dim": p, "weighting": weighting,
+                   "temperature": temperature, "space": space, **(extra or {})},
+        )
+        if isinstance(cfg.latent_dim, int) and cfg.latent_dim > d:
+            raise ValueError(f"latent_dim {cfg.latent_dim} exceeds the env's {d} action dims; give 1 to {d} or 'auto'")
+        hook = _EnvState(episodes)
+        task = Task(name=name or env_name, env=episodes, action_dim=d, feature_dim=p, metrics=_metrics,
+                    temperature=temperature, on_iteration=hook, dtype=torch.float64, weighting=weighting, space=space)
+        with tempfile.TemporaryDirectory(prefix="torch-pepper-") as scratch:
+            folder = Path(scratch if out is None else out)
+            folder.mkdir(parents=True, exist_ok=True)
             results = run_task(task, cfg, folder, progress=progress, logger=logger, resume=resume)
-        finally:
-            for e in {id(x): x for x in (rollout_env, eval_env)}.values():
-                e.close(raise_if_closed=False)
-        if out is not None:
-            from .storage import atomic_save
-
-            policies = {a: dict(v, features=features, max_steps=T, env=env_name) for a, v in hook.policies.items()}
-            atomic_save(lambda path: torch.save(policies, path), folder / "policies.pt")
-    return results
+            if out is not None:
+                policies = {a: dict(v, features=features, max_steps=T, env=env_name) for a, v in hook.policies.items()}
+                atomic_save(lambda path: torch.save(policies, path), folder / "policies.pt")
+        return results
+    finally:
+        for e in {id(x): x for x in (env, eval_base, first)}.values():
+            e.close(raise_if_closed=False)
 
 
 def _metrics(td: TensorDictBase, search) -> dict[str, Tensor]:

@@ -298,7 +298,8 @@ def feature_transform(
     else:
         parts += [ObservationFeatures(observation_keys, out_key="observation_features"),
                   TimeFeatures(max_steps, num_features, out_key="time_features"),
-                  CatTensors(["time_features", "observation_features"], out_key=FEATURES_KEY, del_keys=True, sort=False)]
+                  CatTensors(["time_features", "observation_features"], out_key=FEATURES_KEY, del_keys=True,
+                             sort=False)]
     return Compose(*parts)
 
 
