@@ -11,8 +11,9 @@ for ``steps`` steps (HalfCheetah never ends early):
 - ``plain``: ``gymnasium.make_vec(..., vectorization_mode="sync")`` and a numpy loop.
 - ``train``: one :class:`torch_pepper.training.EnvEpisodes` call, the whole of ``train``'s
   per-iteration sampling (through torchrl's ``GymWrapper`` and transforms).
-- ``train iteration``: a whole ``train`` iteration (sampling, evaluation of the mean policy on
-  one more episode, the EM update), from a 3-iteration ``train`` run, per iteration.
+- ``train iteration``: a whole ``train`` iteration (sampling, the EM update, and the
+  evaluation of the mean policy on one more episode, stepped alone), from a 5-iteration
+  ``train`` run, per iteration (its initial evaluation included).
 - ``collector``: torchrl's ``Collector`` (``reset_at_each_iter``) with an actor computing the
   same actions, one batch of ``rollouts x steps`` frames.
 - ``mujoco``: ``mujoco.mj_step`` on the copies' models and data, ``frame_skip`` steps each,
@@ -83,9 +84,9 @@ def train_iteration(env_id: str, rollouts: int, steps: int, seed: int) -> float:
     from torch_pepper import train
     from torch_pepper.envs import GymFactory
 
-    res = train(GymFactory(env_id), "pepper", "observation", iterations=3, rollouts=rollouts, max_steps=steps,
+    res = train(GymFactory(env_id), "pepper", "observation", iterations=5, rollouts=rollouts, max_steps=steps,
                 seed=seed, progress=False)
-    return res["algorithms"]["pepper"]["seconds"] / 3  # includes iteration 0's evaluation: an upper bound
+    return res["algorithms"]["pepper"]["seconds"] / 5
 
 
 def collector(env_id: str, theta: torch.Tensor, loc, scale, steps: int, seed: int) -> float:

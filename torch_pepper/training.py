@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 from torchrl.data import Bounded
 from torchrl.envs import EnvBase, SerialEnv, StepCounter, TransformedEnv
@@ -177,27 +177,29 @@ class EnvEpisodes:
         keys = ["features", ("next", "reward"), ("next", "done")] + (list(obs.in_keys) if obs is not None else [])
         td = env.reset()
         ended = torch.arange(n) >= real  # padded rows never hold the pass up
-        steps = []
+        buffers: dict = {}  # key -> (n, T, ...): each step copied in, no TensorDict per step
         action_shape, action_dtype = env.action_spec.shape, env.action_spec.dtype
-        for _ in range(T):
+        for t in range(T):
             phi = td.get("features").reshape(n, -1).to(self.dtype)
             a = (theta @ phi.unsqueeze(-1)).squeeze(-1)  # (n, d)
             if self.bounds is not None:
                 a = torch.minimum(torch.maximum(a, self.bounds[0]), self.bounds[1])
             td.set("action", a.reshape(action_shape).to(action_dtype))
             td, following = env.step_and_maybe_reset(td)
-            steps.append(td.select(*keys).reshape(n))
+            for key in keys:
+                x = td.get(key).reshape(n, -1)
+                if t == 0:  # the steps after the pass stopped stay zero: padding
+                    buffers[key] = x.new_zeros(n, T, x.shape[-1])
+                buffers[key][:, t] = x
             ended |= td.get(("next", "done")).reshape(n)
             if bool(ended.all()):
                 break
             td = following
-        out = torch.stack(steps, 1).contiguous()  # [n, t]
-        if out.shape[1] < T:  # every episode ended: the rest is padding, done from here on
-            pad = out[:, -1:].expand(n, T - out.shape[1]).clone().zero_()
-            pad.set(("next", "done"), torch.ones_like(pad.get(("next", "done"))))
-            out = torch.cat([out, pad], 1)
-        done = out.get(("next", "done"))  # (n, T, 1): an episode's end, and every step after it
-        out.set(("next", "done"), done.to(torch.long).cumsum(1) > 0)  # (the env's reset rows are not ours)
+        trailing = {key: td.get(key).shape[len(env.batch_size):] for key in keys}
+        out = TensorDict({key: buf.reshape(n, T, *trailing[key]) for key, buf in buffers.items()}, batch_size=[n, T])
+        # done from each row's first end on: the env's later episodes in a row, and the padding
+        done = out.get(("next", "done"))
+        out.set(("next", "done"), done.to(torch.long).cumsum(1) > 0)
         phi = out.get("features").to(self.dtype)
         out.set("features", phi)
         out.set("action", (theta.unsqueeze(1) @ phi.unsqueeze(-1)).squeeze(-1))  # Theta phi, unclipped

@@ -54,7 +54,7 @@ def plot_curves(results: dict, path: Path, *, metric: str = "return", ylabel: st
     cfg = results["config"]
     ax.set_xlabel("iteration")
     ax.set_ylabel(ylabel or f"{metric} of the mean policy")
-    best = "each algorithm's default elites" if cfg["elites"] is None else f"{cfg['elites']} best"
+    best = "default elites" if cfg["elites"] is None else f"{cfg['elites']} best"
     ax.set_title(f"{results['task']}: {cfg['trials']} trials, {cfg['rollouts']} rollouts, {best}")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
