@@ -66,8 +66,7 @@ def train_sampling(env_id: str, theta: torch.Tensor, loc, scale, steps: int, see
     from torchrl.envs import TransformedEnv
 
     n = theta.shape[0]
-    env = TransformedEnv(GymFactory(env_id)(num_envs=n), feature_transform("observation", max_steps=steps),
-                         auto_unwrap=False)
+    env = TransformedEnv(GymFactory(env_id)(num_envs=n), feature_transform("observation"), auto_unwrap=False)
     episodes = EnvEpisodes(env, env, max_steps=steps, groups=1, seed=seed)
     with torch.no_grad():
         episodes.moments.mean.copy_(torch.as_tensor(loc))

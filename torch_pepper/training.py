@@ -1,7 +1,7 @@
 """PePPER (and every other algorithm of the registry) on any TorchRL env: :func:`train`.
 
-The env is wrapped with the feature transforms (:mod:`torch_pepper.envs.features`) and a
-``StepCounter`` that ends every episode after ``T`` steps; :class:`EnvEpisodes` plays a
+The env is wrapped with the feature transforms (:mod:`torch_pepper.envs.features`);
+:class:`EnvEpisodes` plays a
 search's parameters ``Theta`` (``(*B, H, d, p)``, one matrix per rollout) on it, one pass per
 env batch, and returns the aligned episodes ``[*B, H, T]`` with the steps after each
 episode's end masked (``("next", "done")``); the runner does the rest (iterations,
@@ -177,7 +177,7 @@ class EnvEpisodes:
         keys = ["features", ("next", "reward"), ("next", "done")] + (list(obs.in_keys) if obs is not None else [])
         td = env.reset()
         ended = torch.arange(n) >= real  # padded rows never hold the pass up
-        buffers: dict = {}  # key -> (n, T, ...): each step copied in, no TensorDict per step
+        buffers, trailing = {}, {}  # key -> (n, T, m) and its per-step shape: each step copied in
         action_shape, action_dtype = env.action_spec.shape, env.action_spec.dtype
         for t in range(T):
             phi = td.get("features").reshape(n, -1).to(self.dtype)
@@ -190,12 +190,12 @@ class EnvEpisodes:
                 x = td.get(key).reshape(n, -1)
                 if t == 0:  # the steps after the pass stopped stay zero: padding
                     buffers[key] = x.new_zeros(n, T, x.shape[-1])
+                    trailing[key] = td.get(key).shape[len(env.batch_size):]
                 buffers[key][:, t] = x
             ended |= td.get(("next", "done")).reshape(n)
             if bool(ended.all()):
                 break
             td = following
-        trailing = {key: td.get(key).shape[len(env.batch_size):] for key in keys}
         out = TensorDict({key: buf.reshape(n, T, *trailing[key]) for key, buf in buffers.items()}, batch_size=[n, T])
         # done from each row's first end on: the env's later episodes in a row, and the padding
         done = out.get(("next", "done"))
@@ -394,7 +394,9 @@ def train(
         env_name = _env_name(first)
         for e in (env, eval_base):
             _flat_batch(e)  # refuses more than one batch dim
-        transform = dict(max_steps=T, num_features=num_features, observation_keys=observation_keys)
+        # the passes stop at T themselves: a StepCounter is needed only for the time features
+        transform = dict(max_steps=T if "time" in features else None, num_features=num_features,
+                         observation_keys=observation_keys)
         rollout_env = TransformedEnv(env, feature_transform(features, **transform), auto_unwrap=False)
         eval_env = rollout_env if eval_base is env else TransformedEnv(
             eval_base, feature_transform(features, **transform), auto_unwrap=False)

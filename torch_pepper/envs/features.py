@@ -218,7 +218,8 @@ class ObservationFeatures(Transform):
 
     def observations(self, td: TensorDictBase) -> Tensor:
         """The flattened, concatenated raw observations of ``td`` (``[*S]``) -> ``(*S, o)``."""
-        return torch.cat([td.get(k).reshape(*td.batch_size, -1) for k in self.in_keys], -1)
+        parts = [td.get(k).reshape(*td.batch_size, -1) for k in self.in_keys]
+        return parts[0] if len(parts) == 1 else torch.cat(parts, -1)
 
     def normalise(self, obs: Tensor) -> Tensor:
         """``(obs - loc) / scale``, clipped if asked: ``(*S, o)`` -> ``(*S, o)``."""
