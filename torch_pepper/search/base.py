@@ -89,7 +89,8 @@ class SearchSettings:
         action_dim, feature_dim: ``d``, ``p``.
         batch_shape: ``*B``, the independent learners (trials).
         rollouts: ``H`` per iteration. elites: ``k``, the best rollouts an update uses, or
-            None for the algorithm's own default (:func:`default_elites`).
+            None for the algorithm's own default (REPS: every rollout; top-k: ``H / 2``;
+            CMA-ES: pycma's ``popsize // 2``).
         init_variance: ``s0`` per parameter (rad^2).
         latent_dim: PePPER's ``n`` or ``"auto"``.
         temperature: ``lambda`` of the reward transform ``exp(-lambda cost)``, None if the
