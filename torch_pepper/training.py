@@ -141,13 +141,13 @@ class EnvEpisodes:
     @torch.no_grad()
     def episode(self, theta: Tensor) -> TensorDictBase:
         lead, (d, p) = theta.shape[:-2], theta.shape[-2:]
-        rows = theta.reshape(-1, d, p).to(self.dtype)
+        which = "eval" if exploration_type() == ExplorationType.DETERMINISTIC else "rollout"
+        env = self.envs[which]
+        rows = theta.reshape(-1, d, p).to(dtype=self.dtype, device=env.device)  # the search may live elsewhere
         N = rows.shape[0]
         if N % self.groups:
             raise ValueError(f"theta of shape {tuple(theta.shape)} does not split into {self.groups} learners")
         learner = torch.arange(self.groups).repeat_interleave(N // self.groups)
-        which = "eval" if exploration_type() == ExplorationType.DETERMINISTIC else "rollout"
-        env = self.envs[which]
         n = _flat_batch(env)
         parts = []
         for start in range(0, N, n):
@@ -176,7 +176,7 @@ class EnvEpisodes:
         self.passes += 1
         keys = ["features", ("next", "reward"), ("next", "done")] + (list(obs.in_keys) if obs is not None else [])
         td = env.reset()
-        ended = torch.arange(n) >= real  # padded rows never hold the pass up
+        ended = torch.arange(n, device=theta.device) >= real  # padded rows never hold the pass up
         buffers, trailing = {}, {}  # key -> (n, T, m) and its per-step shape: each step copied in
         action_shape, action_dtype = env.action_spec.shape, env.action_spec.dtype
         for t in range(T):
