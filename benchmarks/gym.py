@@ -38,13 +38,16 @@ sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).re
 import numpy as np
 import torch
 
+from torch_pepper.envs.gym import mujoco_warnings_as_python_warnings
+
 
 def plain_loop(env_id: str, theta: np.ndarray, loc, scale, steps: int, seed: int) -> float:
     import gymnasium as gym
 
     n = theta.shape[0]
-    env = gym.make_vec(env_id, num_envs=n, vectorization_mode="sync",
-                       vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})
+    with mujoco_warnings_as_python_warnings():  # as GymFactory builds its copies
+        env = gym.make_vec(env_id, num_envs=n, vectorization_mode="sync",
+                           vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})
     low, high = env.single_action_space.low, env.single_action_space.high
     obs, _ = env.reset(seed=seed)
     t0 = time.perf_counter()
@@ -119,7 +122,8 @@ def mujoco_floor(env_id: str, n: int, steps: int, seed: int) -> float:
     import gymnasium as gym
     import mujoco
 
-    envs = [gym.make(env_id).unwrapped for _ in range(n)]
+    with mujoco_warnings_as_python_warnings():
+        envs = [gym.make(env_id).unwrapped for _ in range(n)]
     for i, e in enumerate(envs):
         e.reset(seed=seed + i)
     models = [(e.model, e.data, e.frame_skip) for e in envs]
@@ -141,7 +145,8 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)  # one thread: these are small ops, stepped one at a time
     import gymnasium as gym
 
-    probe = gym.make(args.env)
+    with mujoco_warnings_as_python_warnings():
+        probe = gym.make(args.env)
     o, d = probe.observation_space.shape[0], probe.action_space.shape[0]
     probe.close()
     g = torch.Generator().manual_seed(args.seed)

@@ -10,7 +10,7 @@ from typing import Any
 from torchrl.envs import EnvBase
 
 
-__all__ = ["GymFactory"]
+__all__ = ["GymFactory", "mujoco_warnings_as_python_warnings"]
 
 
 class GymFactory:
@@ -44,7 +44,7 @@ class GymFactory:
         from torchrl.envs import GymWrapper
 
         try:
-            with _mujoco_warnings_as_python_warnings():
+            with mujoco_warnings_as_python_warnings():
                 env = gym.make_vec(self.env_id, num_envs=num_envs, vectorization_mode="sync",
                                    vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
                                    **self.make_kwargs)
@@ -64,7 +64,7 @@ class GymFactory:
 
 
 @contextlib.contextmanager
-def _mujoco_warnings_as_python_warnings():
+def mujoco_warnings_as_python_warnings():
     """MuJoCo's warnings as ``RuntimeWarning`` inside the block (no-op without mujoco)."""
     try:
         import mujoco
