@@ -6,7 +6,6 @@ run's record); :func:`run_algorithm` the ask/evaluate/tell loop of one algorithm
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -21,7 +20,8 @@ from torch import Tensor
 from .names import ALGORITHMS
 from .search import ALGORITHMS as REGISTRY
 from .search import Search, episode_returns, make_search
-from .storage import atomic_save, atomic_write_json, load_checkpoint, remove_temporaries
+from .storage import (atomic_save, atomic_write_json, holds_finished_run, load_checkpoint, remove_temporaries,
+                      save_broken_run)
 
 __all__ = ["IterationHook", "Task", "RunConfig", "evaluate_mean", "run_algorithm", "run_task"]
 
@@ -309,15 +309,6 @@ def _config_dict(cfg: RunConfig) -> dict:
     return d
 
 
-def _holds_finished_run(path: Path) -> bool:
-    """Whether ``path`` is a ``results.json`` of a run that ended without an error."""
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return False
-    return isinstance(record, dict) and isinstance(record.get("algorithms"), dict) and "error" not in record
-
-
 def run_task(
     task: Task,
     cfg: RunConfig,
@@ -371,7 +362,7 @@ def run_task(
         "task": task.name, "config": config, "algorithms": {}
     }
     # a new run keeps an earlier finished run's record until it has results of its own
-    keep_earlier = [not resume and _holds_finished_run(out / "results.json")]
+    keep_earlier = [not resume and holds_finished_run(out / "results.json")]
     last, cost, latest = [time.monotonic()], [0.0], [None]
 
     def write_results() -> None:
@@ -403,7 +394,7 @@ def run_task(
             )
         except Exception as exc:  # keep what was learned: results.json says how far it got and why
             if not keep_earlier[0]:
-                _save_broken_run(out, results, latest[0], exc)
+                save_broken_run(out, results, latest[0], exc)
             raise
         write_results()
         save(None, force=True)
@@ -411,14 +402,3 @@ def run_task(
             after_each(results)
     write_results()  # also on the resume of a finished run: rebuilds a lost or damaged file
     return results
-
-
-def _save_broken_run(out: Path, results: dict, current: dict | None, exc: Exception) -> None:
-    """``results.json`` of a run that stopped on an error: the finished algorithms, the
-    running one's iterations so far (``"partial": true``), and ``"error"``."""
-    broken = dict(results, algorithms=dict(results["algorithms"]), error=f"{type(exc).__name__}: {exc}")
-    if current is not None:
-        broken["algorithms"][current["algo"]] = dict(
-            current["history"], final=current["final"], partial=True, iterations_done=current["iteration"]
-        )
-    atomic_write_json(out / "results.json", broken)

@@ -1,5 +1,5 @@
-"""Files a run writes: atomic writes (an interrupted run keeps the last complete file) and
-the run's checkpoint."""
+"""Files a run writes: atomic writes (an interrupted run keeps the last complete file), the
+run's checkpoint, and the ``results.json`` of a finished or a broken run."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["TEMP_MARK", "atomic_save", "atomic_write_json", "load_checkpoint", "remove_temporaries"]
+__all__ = ["TEMP_MARK", "atomic_save", "atomic_write_json", "holds_finished_run", "load_checkpoint",
+           "remove_temporaries", "save_broken_run"]
 
 #: Marks the name of a file being written by :func:`atomic_save`: ``<stem>.tmp-XXXXXXXX<suffix>``
 #: (the suffix kept, for writers that choose the format by it). A killed run leaves it behind.
@@ -99,3 +100,23 @@ def load_checkpoint(out: Path) -> dict:
     if not (isinstance(state, dict) and isinstance(state.get("config"), dict)):
         raise ValueError(f"{path} is not a run's checkpoint, so {out} cannot be resumed: start a new run")
     return state
+
+
+def holds_finished_run(path: Path) -> bool:
+    """Whether ``path`` is a ``results.json`` of a run that ended without an error."""
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(record, dict) and isinstance(record.get("algorithms"), dict) and "error" not in record
+
+
+def save_broken_run(out: Path, results: dict, current: dict | None, exc: Exception) -> None:
+    """``results.json`` of a run that stopped on an error: the finished algorithms, the
+    running one's iterations so far (``"partial": true``), and ``"error"``."""
+    broken = dict(results, algorithms=dict(results["algorithms"]), error=f"{type(exc).__name__}: {exc}")
+    if current is not None:
+        broken["algorithms"][current["algo"]] = dict(
+            current["history"], final=current["final"], partial=True, iterations_done=current["iteration"]
+        )
+    atomic_write_json(out / "results.json", broken)

@@ -1,9 +1,8 @@
 """PePPER (and every other algorithm of the registry) on any TorchRL env: :func:`train`.
 
 The env is wrapped with the feature transforms (:mod:`torch_pepper.envs.features`);
-:class:`EnvEpisodes` plays a
-search's parameters ``Theta`` (``(*B, H, d, p)``, one matrix per rollout) on it, one pass per
-env batch, and returns the aligned episodes ``[*B, H, T]`` with the steps after each
+:class:`~torch_pepper.envs.rollouts.EnvEpisodes` plays a search's parameters ``Theta``
+(``(*B, H, d, p)``, one matrix per rollout) on it, one pass per env batch, and returns the aligned episodes ``[*B, H, T]`` with the steps after each
 episode's end masked (``("next", "done")``); the runner does the rest (iterations,
 evaluation of the mean policy, ``results.json``, checkpoints and resume, progress, logging).
 """
@@ -17,40 +16,23 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torch import Tensor
-from torchrl.data import Bounded
 from torchrl.envs import EnvBase, SerialEnv, StepCounter, TransformedEnv
-from torchrl.envs.utils import ExplorationType, exploration_type
 
-from .envs.features import (
-    FEATURE_KINDS,
-    ObservationFeatures,
-    RunningMoments,
-    TimeFeatures,
-    feature_transform,
-    find_transform,
-    statistics,
-)
+from .envs.features import FEATURE_KINDS, TimeFeatures, feature_transform, find_transform, statistics
+from .envs.rollouts import EnvEpisodes, flat_batch
 from .functional import valid_mask
-from .policies import THETA_KEY
 from .runner import IterationHook, RunConfig, Task, run_task
 from .storage import atomic_save
 
-__all__ = ["EnvEpisodes", "train"]
+__all__ = ["default_init_variance", "train"]
 
 #: The initial exploration's action standard deviation, as a fraction of each action
 #: dimension's half range (of 1 for unbounded actions): 0.5, a quarter of the range, as
 #: pycma advises for CMA-ES's sigma0 (a quarter of the search domain's width). See
 #: :func:`default_init_variance`.
 ACTION_SPREAD = 0.5
-
-
-def _flat_batch(env: EnvBase) -> int:
-    if len(env.batch_size) > 1:
-        raise ValueError(f"make_env() returned an env with batch size {tuple(env.batch_size)}; train takes an "
-                         "unbatched env or one batch dim of parallel copies, e.g. GymEnv(..., num_envs=n)")
-    return env.batch_size.numel()
 
 
 def _gym_spec(env: EnvBase):
@@ -77,142 +59,6 @@ def _env_name(env: EnvBase) -> str:
     while isinstance(base, TransformedEnv):
         base = base.base_env
     return getattr(_gym_spec(env), "id", None) or type(base).__name__
-
-
-def _action_bounds(env: EnvBase, dtype: torch.dtype) -> tuple[Tensor, Tensor] | None:
-    spec = env.action_spec
-    if isinstance(spec, Bounded):
-        d = spec.shape[-1]
-        low, high = spec.space.low.reshape(-1, d)[0].to(dtype), spec.space.high.reshape(-1, d)[0].to(dtype)
-        if torch.isfinite(low).all() and torch.isfinite(high).all():
-            return low, high
-    return None
-
-
-class EnvEpisodes:
-    """Plays one parameter matrix per rollout on a TorchRL env, ``a_t = Theta phi_t``.
-
-    Args:
-        rollout_env, eval_env: featured envs (``"features"`` in every step) of batch ``()`` or
-            ``(n,)``; the mean policy is played on ``eval_env`` (under torchrl's
-            ``ExplorationType.DETERMINISTIC``, as the runner evaluates), the rollouts on
-            ``rollout_env``. Rows are played ``n`` at a time; a last, partial pass is padded.
-        max_steps: ``T``; a pass stops once every real row's episode has ended.
-        groups: ``B``, the learners: each keeps its own observation statistics.
-        seed: every pass first seeds the env with ``seed`` plus the pass count (restored
-            with :meth:`state_dict`), so a resumed run plays the same episodes.
-        dtype: of the features, actions and ``Theta`` the episodes return.
-
-    ``episode(theta)``: ``theta`` ``(*B, H, d, p)`` -> TensorDict ``[*B, H, T]`` with
-    ``"features"``, ``"action"`` (``Theta phi``, before the env's action bounds clip it),
-    ``("next", "reward")``, ``("next", "done")`` (True from each episode's last step on),
-    ``("exploration", "theta")`` (the rollout's ``Theta``) and the raw observations the
-    features read. Afterwards the observations of the valid steps
-    are folded into each learner's statistics (:class:`ObservationFeatures`): the features
-    stay frozen within every call.
-    """
-
-    def __init__(self, rollout_env: EnvBase, eval_env: EnvBase, *, max_steps: int, groups: int, seed: int,
-                 dtype: torch.dtype = torch.float64) -> None:
-        self.envs = {"rollout": rollout_env, "eval": eval_env}
-        for env in self.envs.values():
-            env.observation_spec  # builds the transforms' specs: ObservationFeatures learns its dims there
-        self.max_steps, self.groups, self.seed, self.dtype = int(max_steps), int(groups), int(seed), dtype
-        self.observation = {k: find_transform(e, ObservationFeatures) for k, e in self.envs.items()}
-        obs = self.observation["rollout"]
-        self.moments = None if obs is None else RunningMoments(obs.obs_dim, (self.groups,))
-        self.bounds = _action_bounds(rollout_env, dtype)
-        self.passes = 0
-
-    def restart(self) -> None:
-        """Forget the statistics and the pass count: a new algorithm starts as the first did."""
-        self.passes = 0
-        if self.moments is not None:
-            self.moments = RunningMoments(self.moments.mean.shape[-1], (self.groups,))
-
-    def state_dict(self) -> dict:
-        return {"passes": self.passes, "moments": None if self.moments is None else self.moments.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.passes = state["passes"]
-        if self.moments is not None:
-            self.moments.load_state_dict(state["moments"])
-
-    @torch.no_grad()
-    def episode(self, theta: Tensor) -> TensorDictBase:
-        lead, (d, p) = theta.shape[:-2], theta.shape[-2:]
-        which = "eval" if exploration_type() == ExplorationType.DETERMINISTIC else "rollout"
-        env = self.envs[which]
-        rows = theta.reshape(-1, d, p).to(dtype=self.dtype, device=env.device)  # the search may live elsewhere
-        N = rows.shape[0]
-        if N % self.groups:
-            raise ValueError(f"theta of shape {tuple(theta.shape)} does not split into {self.groups} learners")
-        learner = torch.arange(self.groups).repeat_interleave(N // self.groups)
-        n = _flat_batch(env)
-        parts = []
-        for start in range(0, N, n):
-            idx = torch.arange(start, min(start + n, N))
-            pad = idx[-1:].expand(n - idx.numel())  # a partial last pass repeats its last row
-            take = torch.cat([idx, pad])
-            parts.append(self._play(env, which, rows[take], learner[take], idx.numel()))
-        td = torch.cat(parts, 0)[:N].reshape(*lead, self.max_steps)
-        self._fold(td)
-        # each rollout's Theta, held for its episode: a view, no copy per step
-        td.set(THETA_KEY, rows.reshape(*lead, 1, d, p).expand(*lead, self.max_steps, d, p))
-        return td
-
-    def _play(self, env: EnvBase, which: str, theta: Tensor, learner: Tensor, real: int) -> TensorDictBase:
-        """One pass: ``theta`` ``(n, d, p)`` on the ``n`` env rows -> ``[n, T]``."""
-        n, T = theta.shape[0], self.max_steps
-        obs = self.observation[which]
-        if obs is not None and self.moments is not None:
-            loc, scale = statistics(self.moments)
-            shape = (*env.batch_size, obs.obs_dim)
-            obs.set_statistics(loc[learner].reshape(shape), scale[learner].reshape(shape))
-        try:
-            env.set_seed(self.seed + self.passes)
-        except NotImplementedError:  # an env without seeding: its own randomness decides
-            pass
-        self.passes += 1
-        keys = ["features", ("next", "reward"), ("next", "done")] + (list(obs.in_keys) if obs is not None else [])
-        td = env.reset()
-        ended = torch.arange(n, device=theta.device) >= real  # padded rows never hold the pass up
-        buffers, trailing = {}, {}  # key -> (n, T, m) and its per-step shape: each step copied in
-        action_shape, action_dtype = env.action_spec.shape, env.action_spec.dtype
-        for t in range(T):
-            phi = td.get("features").reshape(n, -1).to(self.dtype)
-            a = (theta @ phi.unsqueeze(-1)).squeeze(-1)  # (n, d)
-            if self.bounds is not None:
-                a = torch.minimum(torch.maximum(a, self.bounds[0]), self.bounds[1])
-            td.set("action", a.reshape(action_shape).to(action_dtype))
-            td, following = env.step_and_maybe_reset(td)
-            for key in keys:
-                x = td.get(key).reshape(n, -1)
-                if t == 0:  # the steps after the pass stopped stay zero: padding
-                    buffers[key] = x.new_zeros(n, T, x.shape[-1])
-                    trailing[key] = td.get(key).shape[len(env.batch_size):]
-                buffers[key][:, t] = x
-            ended |= td.get(("next", "done")).reshape(n)
-            if bool(ended.all()):
-                break
-            td = following
-        out = TensorDict({key: buf.reshape(n, T, *trailing[key]) for key, buf in buffers.items()}, batch_size=[n, T])
-        # done from each row's first end on: the env's later episodes in a row, and the padding
-        done = out.get(("next", "done"))
-        out.set(("next", "done"), done.to(torch.long).cumsum(1) > 0)
-        phi = out.get("features").to(self.dtype)
-        out.set("features", phi)
-        out.set("action", (theta.unsqueeze(1) @ phi.unsqueeze(-1)).squeeze(-1))  # Theta phi, unclipped
-        out.set(("next", "reward"), out.get(("next", "reward")).to(self.dtype))
-        return out
-
-    def _fold(self, td: TensorDictBase) -> None:
-        obs = self.observation["rollout"]
-        if obs is None or self.moments is None:
-            return
-        td = td.select(("next", "done"), *obs.in_keys).reshape(self.groups, -1)  # [B, H T]
-        mask = valid_mask(td.get(("next", "done")).reshape(self.groups, -1, self.max_steps)).reshape(self.groups, -1)
-        self.moments.update(obs.observations(td), mask)
 
 
 class _EnvState(IterationHook):
@@ -393,7 +239,7 @@ def train(
             raise ValueError(f"max_steps must be a whole number >= 1, got {T!r}")
         env_name = _env_name(first)
         for e in (env, eval_base):
-            _flat_batch(e)  # refuses more than one batch dim
+            flat_batch(e)  # refuses more than one batch dim
         # the passes stop at T themselves: a StepCounter is needed only for the time features
         transform = dict(max_steps=T if "time" in features else None, num_features=num_features,
                          observation_keys=observation_keys)
