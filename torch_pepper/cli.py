@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from .loggers import LOGGERS, check_logger
-from .names import ALGORITHMS
+from .names import ALGORITHMS, PEERS
 from .tasks import COMMON_DEFAULTS, TASKS, TaskSpec, number_above, whole_number
 
 __all__ = ["main", "build_parser"]
@@ -101,7 +101,8 @@ def _add_task(sub, spec: TaskSpec) -> None:
         p.add_argument(flag, default=None, help=help + shown, **kw)
 
     # every option defaults to None, so that main() knows which were given (see --resume)
-    add("--algos", f"comma-separated algorithms, from: {', '.join(ALGORITHMS)}", metavar="A,B")
+    add("--algos", f"comma-separated algorithms, from: {', '.join(ALGORITHMS)}; or all, or peers "
+        f"({', '.join(PEERS)})", metavar="A,B")
     add("--trials", "independent trials, batched", type=whole_number(1), metavar="N")
     add("--iterations", "updates per trial", type=whole_number(1), metavar="N")
     add("--rollouts", "H, rollouts per iteration", type=whole_number(1), metavar="H")
@@ -144,6 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _check_algos(text: str) -> list[str]:
+    groups = {"all": list(ALGORITHMS), "peers": list(PEERS)}
+    if text.strip() in groups:
+        return groups[text.strip()]
     algos = [a.strip() for a in text.split(",") if a.strip()]
     if not algos:
         raise UsageError(f"--algos {text!r} names no algorithm; give one or more of {','.join(ALGORITHMS)}")

@@ -7,7 +7,7 @@ can list and check the names without importing torch.
 
 from __future__ import annotations
 
-__all__ = ["ALGORITHMS", "COMPARISON", "FEATURE_KINDS"]
+__all__ = ["ALGORITHMS", "COMPARISON", "FEATURE_KINDS", "PEERS"]
 
 #: Every algorithm name, in the order the command line lists them.
 ALGORITHMS = (
@@ -19,10 +19,15 @@ ALGORITHMS = (
     "power-joint",
     "cmaes",
     "pepper-adaptive",
+    "sep-cmaes",
+    "pibb",
 )
 
 #: The seven algorithms of the thesis's comparison (DESIGN), run by ``torch-pepper arm``.
 COMPARISON = ALGORITHMS[:7]
+
+#: The methods a robot-learning user would pick instead (``--algos peers``).
+PEERS = ("sep-cmaes", "pibb")
 
 #: The feature choices of :func:`torch_pepper.train` and ``torch-pepper gym --features``:
 #: time (open loop), the observation (feedback), or both.

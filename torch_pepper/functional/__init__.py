@@ -25,7 +25,7 @@ carry ``Q = 0``: every sum below is weighted by ``Q``, so they drop out exactly.
 tensor([[6., 5., 3.]])
 """
 
-from . import latent, pepper, power, reps, rewards
+from . import latent, pepper, pibb, power, reps, rewards
 from .latent import grow_latent_column, latent_column_variances, principal_axes, prune_latent_column
 from .pepper import (
     COLLINEARITY_THRESHOLD,
@@ -42,6 +42,7 @@ from .pepper import (
     pepper_noise_update,
     pepper_w_update,
 )
+from .pibb import pibb_update, pibb_weights
 from .power import (
     floor_covariance,
     power_covariance_update,
@@ -63,4 +64,4 @@ from .rewards import (
 )
 
 #: every submodule's public functions (each module's own ``__all__`` is the one list)
-__all__ = [*rewards.__all__, *reps.__all__, *pepper.__all__, *power.__all__, *latent.__all__]
+__all__ = [*rewards.__all__, *reps.__all__, *pepper.__all__, *power.__all__, *latent.__all__, *pibb.__all__]

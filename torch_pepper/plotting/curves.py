@@ -16,6 +16,8 @@ COLORS = {
     "power-joint": "#9467bd",
     "cmaes": "#ff7f0e",
     "pepper-adaptive": "#111111",
+    "sep-cmaes": "#bcbd22",
+    "pibb": "#17becf",
 }
 
 

@@ -45,6 +45,9 @@ class CMAESSearch(Search):
         rollouts: ``H`` (popsize). elites: ``k`` (``CMA_mu``).
         seed: learner ``b`` uses seed ``seed + b`` (pycma seeds numpy's global generator
             when it samples, so runs are repeatable only for a fixed seed).
+        diagonal: separable CMA-ES (``sep-cmaes``; Ros & Hansen 2008): pycma's
+            ``CMA_diagonal=True``, a diagonal covariance learnt at a rate ~``d p`` times
+            faster than the full one's.
 
     Random numbers: pycma draws from numpy's global generator through two paths, the
     ``randn`` its sampler and options hold (a bound method of the global ``RandomState``,
@@ -60,7 +63,7 @@ class CMAESSearch(Search):
     """
 
     def __init__(
-        self, x0: Tensor, *, init_variance: float, rollouts: int, elites: int, seed: int
+        self, x0: Tensor, *, init_variance: float, rollouts: int, elites: int, seed: int, diagonal: bool = False
     ) -> None:
         import cma
 
@@ -90,6 +93,8 @@ class CMAESSearch(Search):
             "tolupsigma": float("inf"),
             "tolstdupsigma": float("inf"),  # cma's stdupsigma check, if present
         }
+        if diagonal:  # separable CMA-ES (Ros & Hansen 2008): pycma's diagonal covariance, all along
+            opts["CMA_diagonal"] = True
         known = cma.CMAOptions()
         opts = {k: v for k, v in opts.items() if k in known}
         self.rollouts = int(rollouts)
@@ -125,7 +130,7 @@ class CMAESSearch(Search):
         search space is then the action space), else None."""
         if self.shape[-1] != 1:
             return None
-        vecs = [torch.linalg.eigh(torch.as_tensor(es.sm.covariance_matrix)).eigenvectors[:, -1] for es in self.es]
+        vecs = [torch.linalg.eigh(torch.as_tensor(_covariance(es))).eigenvectors[:, -1] for es in self.es]
         return torch.stack(vecs).to(self.dtype).reshape(*self.shape[:-1])
 
     def state_dict(self) -> dict:
@@ -137,3 +142,12 @@ class CMAESSearch(Search):
         self.es = _Unpickler(io.BytesIO(state["es"])).load()
         np.random.set_state(state["numpy_rng"])
         self._asked = None
+
+
+def _covariance(es) -> np.ndarray:
+    """The strategy's covariance shape: its full matrix, or, for separable CMA-ES (whose
+    sampler keeps none), the diagonal of its per-coordinate scaling."""
+    C = es.sm.covariance_matrix
+    if C is not None:
+        return C
+    return np.diag(np.broadcast_to(np.asarray(es.sigma_vec.scaling, dtype=float), (es.N,)) ** 2)

@@ -18,6 +18,7 @@ from ..policies import PePPERPolicy, PoWERPolicy
 from .base import Search, SearchSettings
 from .cmaes import CMAESSearch
 from .em import EMSearch, PePPERSearch
+from .pibb import PIBBSearch
 
 __all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ALGORITHMS", "COMPARISON", "Algorithm", "make_search"]
 
@@ -98,10 +99,16 @@ def _power(s: SearchSettings, *, covariance: str) -> Search:
     return _start(EMSearch(policy, loss, rollouts=s.rollouts, generator=g), s)
 
 
-def _cmaes(s: SearchSettings) -> Search:
+def _cmaes(s: SearchSettings, *, diagonal: bool = False) -> Search:
     # elites None: pycma's own default, CMA_mu = popsize // 2
     return CMAESSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts,
-                       elites=s.elites_or(max(1, s.rollouts // 2)), seed=s.seed)
+                       elites=s.elites_or(max(1, s.rollouts // 2)), seed=s.seed, diagonal=diagonal)
+
+
+def _pibb(s: SearchSettings) -> Search:
+    """PI^BB with its paper's eliteness h = 10 over all rollouts; ignores ``elites``."""
+    return PIBBSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts,
+                      variance_floor=s.variance_floor, generator=_generator(s))
 
 
 #: Every algorithm by name, in the order the command line lists them.
@@ -114,6 +121,8 @@ ALGORITHMS: Mapping[str, Algorithm] = MappingProxyType({a.name: a for a in (
     Algorithm("power-joint", partial(_power, covariance="joint")),
     Algorithm("cmaes", _cmaes),
     Algorithm("pepper-adaptive", _pepper_adaptive, credit=True),
+    Algorithm("sep-cmaes", partial(_cmaes, diagonal=True)),
+    Algorithm("pibb", _pibb),
 )})
 
 
