@@ -177,6 +177,7 @@ def test_float32_subnormal_rewards_give_the_float64_update(name, denormals_kept)
 
 
 def test_reward_scale_is_an_exact_power_of_two_and_one_for_ordinary_rewards():
+    torch.set_flush_denormal(False)  # 1e-40 is a float32 denormal: the command line flushes them in-process
     r = torch.tensor([[[1e38, 5.0]], [[1e-40, 0.0]], [[0.3, 2.0]], [[0.0, 0.0]]])  # (4 learners, 1, 2)
     f = F.reward_scale(r)
     mantissa, _ = torch.frexp(f)
