@@ -7,7 +7,7 @@ can list and check the names without importing torch.
 
 from __future__ import annotations
 
-__all__ = ["ALGORITHMS", "COMPARISON", "FEATURE_KINDS", "PEERS"]
+__all__ = ["ALGORITHMS", "COMPARISON", "FEATURE_KINDS", "PEERS", "SPACES", "WEIGHTINGS"]
 
 #: Every algorithm name, in the order the command line lists them.
 ALGORITHMS = (
@@ -32,3 +32,10 @@ PEERS = ("sep-cmaes", "pibb")
 #: The feature choices of :func:`torch_pepper.train` and ``torch-pepper gym --features``:
 #: time (open loop), the observation (feedback), or both.
 FEATURE_KINDS = ("time", "observation", "time+observation")
+
+#: How the EM losses weigh rollouts: the thesis's top-k, or REPS (signed returns).
+WEIGHTINGS = ("topk", "reps")
+
+#: Where the EM losses fit the exploration: every step's action (the thesis), or the
+#: rollouts' recorded parameters.
+SPACES = ("action", "parameter")

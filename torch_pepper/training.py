@@ -20,10 +20,14 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.envs import EnvBase, SerialEnv, StepCounter, TransformedEnv
 
-from .envs.features import FEATURE_KINDS, TimeFeatures, feature_transform, find_transform, statistics
+from .envs.features import (FEATURE_KINDS, ObservationFeatures, TimeFeatures, feature_transform, find_transform,
+                            statistics)
 from .envs.rollouts import EnvEpisodes, flat_batch
 from .functional import valid_mask
+from .names import SPACES
+from .objectives.weighting import make_weighting
 from .runner import IterationHook, RunConfig, Task, run_task
+from .search.registry import ADAPTIVE_EPSILON
 from .storage import atomic_save
 
 __all__ = ["default_init_variance", "train"]
@@ -35,11 +39,15 @@ __all__ = ["default_init_variance", "train"]
 ACTION_SPREAD = 0.5
 
 
-def _gym_spec(env: EnvBase):
-    """The Gymnasium ``EnvSpec`` behind a torchrl Gym wrapper (or its vector env), else None."""
+def _innermost(env: EnvBase) -> EnvBase:
     while isinstance(env, TransformedEnv):
         env = env.base_env
-    gym_env = getattr(env, "_env", None)
+    return env
+
+
+def _gym_spec(env: EnvBase):
+    """The Gymnasium ``EnvSpec`` behind a torchrl Gym wrapper (or its vector env), else None."""
+    gym_env = getattr(_innermost(env), "_env", None)
     return getattr(gym_env, "spec", None) or getattr(getattr(gym_env, "envs", [None])[0], "spec", None)
 
 
@@ -55,10 +63,7 @@ def _episode_length(env: EnvBase) -> int | None:
 
 def _env_name(env: EnvBase) -> str:
     """The Gymnasium id, or the class name of the innermost env."""
-    base = env
-    while isinstance(base, TransformedEnv):
-        base = base.base_env
-    return getattr(_gym_spec(env), "id", None) or type(base).__name__
+    return getattr(_gym_spec(env), "id", None) or type(_innermost(env)).__name__
 
 
 class _EnvState(IterationHook):
@@ -98,15 +103,15 @@ def default_init_variance(phi_square: float, bounds: tuple[Tensor, Tensor] | Non
     return (ACTION_SPREAD * half) ** 2 / phi_square
 
 
-def _mean_square_norm(kind: str, time: TimeFeatures | None, obs_dim: int) -> float:
+def _mean_square_norm(time: TimeFeatures | None, obs: ObservationFeatures | None) -> float:
     """Mean ``|phi|^2`` of the features: the time features' over ``1..T``, one per
     normalised observation dim (unit variance), one for the constant."""
     total = 0.0
     if time is not None:
         phi = time.basis(torch.arange(1, time.max_steps + 1))
         total += float((phi * phi).sum(-1).mean())
-    if "observation" in kind:
-        total += obs_dim + 1
+    if obs is not None:
+        total += obs.num_features
     return total
 
 
@@ -218,14 +223,11 @@ def train(
     """
     if features not in FEATURE_KINDS:
         raise ValueError(f"features must be one of {', '.join(FEATURE_KINDS)}, got {features!r}")
-    if weighting not in ("reps", "topk"):
-        raise ValueError(f"weighting must be 'reps' or 'topk', got {weighting!r}")
-    if weighting == "reps" and temperature is not None:
-        raise ValueError("temperature is the exponential transform of weighting='topk'; REPS chooses its own: "
-                         "pass weighting='topk' with it, or drop it")
+    # the losses' own checks, before any env is built
+    make_weighting(weighting, temperature=temperature, epsilon=ADAPTIVE_EPSILON, credit="episode")
     space = ("parameter" if "observation" in features else "action") if space is None else space
-    if space not in ("action", "parameter"):
-        raise ValueError(f"space must be 'action' or 'parameter', got {space!r}")
+    if space not in SPACES:
+        raise ValueError(f"space must be one of {', '.join(SPACES)}, got {space!r}")
     algos = [algorithm] if isinstance(algorithm, str) else list(algorithm)
     for what, value in (("trials", trials), ("rollouts", rollouts)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -256,7 +258,7 @@ def train(
         obs = episodes.observation["rollout"]
         if init_variance is None:
             time = find_transform(rollout_env, TimeFeatures)
-            phi_square = _mean_square_norm(features, time, obs.obs_dim if obs else 0)
+            phi_square = _mean_square_norm(time, obs)
             init_variance = default_init_variance(phi_square, episodes.bounds)
         latent_dim = math.ceil(d / 2) if latent_dim is None else latent_dim
         cfg = RunConfig(

@@ -13,6 +13,7 @@ from torch import Tensor
 from torchrl.objectives import LossModule
 
 from .. import functional as F
+from ..names import SPACES
 from ..episodes import check_episode_starts
 from ..functional.pepper import excited_features
 from ..policies import THETA_KEY
@@ -176,8 +177,8 @@ class _EMLoss(LossModule):
         space: str = "action",
     ) -> None:
         super().__init__()
-        if space not in ("action", "parameter"):
-            raise ValueError(f"space must be 'action' or 'parameter', got {space!r}")
+        if space not in SPACES:
+            raise ValueError(f"space must be one of {', '.join(SPACES)}, got {space!r}")
         self.space = space
         if elites is not None and (isinstance(elites, bool) or int(elites) != elites or elites < 1):
             raise ValueError(f"elites k must be a whole number >= 1 (or None for all rollouts), got {elites!r}")

@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from .. import functional as F
+from ..names import WEIGHTINGS
 
 __all__ = ["Weights", "RolloutWeighting", "TopK", "REPS", "EpisodeCredit", "FeatureCredit", "make_weighting"]
 
@@ -129,10 +130,11 @@ def make_weighting(weighting: str, *, temperature: float | None, epsilon: float,
     >>> type(make_weighting("reps", temperature=None, epsilon=1.0, credit="features").credit).__name__
     'FeatureCredit'
     """
-    if weighting not in ("topk", "reps"):
-        raise ValueError(f"weighting must be 'topk' or 'reps', got {weighting!r}")
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"weighting must be one of {', '.join(WEIGHTINGS)}, got {weighting!r}")
     if weighting == "reps" and temperature is not None:
-        raise ValueError("REPS chooses its own temperature: pass temperature=None with weighting='reps'")
+        raise ValueError("REPS chooses its own temperature: pass temperature=None with weighting='reps', or "
+                         "weighting='topk' to use the exponential transform exp(lambda r)")
     if not (epsilon > 0 and epsilon < float("inf")):
         raise ValueError(f"the REPS KL bound epsilon must be a positive number, got {epsilon}")
     if credit not in _CREDITS:

@@ -24,7 +24,7 @@ from importlib import import_module
 from types import MappingProxyType
 from typing import Any
 
-from ..names import COMPARISON, FEATURE_KINDS
+from ..names import COMPARISON, FEATURE_KINDS, SPACES, WEIGHTINGS
 
 __all__ = ["TASKS", "COMMON_DEFAULTS", "TaskOption", "TaskSpec", "number_above", "one_of", "whole_number"]
 
@@ -254,11 +254,11 @@ GYM = TaskSpec(
                    in_config=True, metavar="F"),
         TaskOption("max_steps", whole_number(1), "T, steps per episode",
                    in_config=True, metavar="T"),
-        TaskOption("weighting", one_of("reps", "topk"), "how the EM algorithms weigh rollouts: reps (returns of "
+        TaskOption("weighting", one_of(*WEIGHTINGS), "how the EM algorithms weigh rollouts: reps (returns of "
                    "any sign) or topk (the thesis's; rewards >= 0 or --temperature)", in_config=True, metavar="W"),
         TaskOption("temperature", number_above(0.0), "lambda of the reward transform exp(lambda r) of --weighting "
                    "topk", in_config=True, metavar="LAMBDA"),
-        TaskOption("space", one_of("action", "parameter"), "where EM fits its exploration: parameter (each "
+        TaskOption("space", one_of(*SPACES), "where EM fits its exploration: parameter (each "
                    "rollout's Theta; default with observation features) or action (every step's action)",
                    in_config=True, metavar="S"),
     ),
