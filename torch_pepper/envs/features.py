@@ -183,7 +183,6 @@ class ObservationFeatures(Transform):
         self._auto_keys = in_keys is None
         self.bias, self.clip = bool(bias), clip
         self.obs_dim = 0
-        self._sizes: list[int] = []
         self.register_buffer("loc", torch.zeros(0))
         self.register_buffer("scale", torch.ones(0))
         self.moments: RunningMoments | None = None
@@ -203,15 +202,14 @@ class ObservationFeatures(Transform):
                 raise ValueError("the env's observation spec has no floating-point entry to build features from; "
                                  "pass in_keys=[...]")
             self.in_keys = keys
-        sizes = []
+        dim = 0
         for key in self.in_keys:
             if key not in observation_spec.keys(include_nested=True):
                 raise KeyError(f"ObservationFeatures: the env has no observation {key!r}; it has "
                                f"{list(observation_spec.keys(include_nested=True, leaves_only=True))}")
-            sizes.append(math.prod(observation_spec[key].shape[nb:]))
-        dim = sum(sizes)
+            dim += math.prod(observation_spec[key].shape[nb:])
         if dim != self.obs_dim or self.moments is None:
-            self.obs_dim, self._sizes = dim, sizes
+            self.obs_dim = dim
             self.loc = torch.zeros(dim, device=observation_spec.device)
             self.scale = torch.ones(dim, device=observation_spec.device)
             self.moments = RunningMoments(dim)
