@@ -1,6 +1,7 @@
-"""Time one NAO iteration (20 rollouts) in-process and with 1 and 2 worker processes.
+"""Time one NAO iteration (20 rollouts) in-process and with 1 and 2 worker processes, against
+the physics-only time of the same rollouts.
 
-    python benchmarks/nao.py [--rollouts 20] [--repeats 3] [--init-variance 0.01]
+    python benchmarks/nao.py [--rollouts 20] [--repeats 3] [--init-variance 0.01] [--solver-iterations 50]
 
 Each "iteration" is one ``episode`` call on ``rollouts`` parameter draws
 ``theta ~ N(0, s0)`` (s0 in rad^2 per entry), the cost of one PePPER iteration's sampling
@@ -8,18 +9,73 @@ Each "iteration" is one ``episode`` call on ``rollouts`` parameter draws
 The same draws are used for every configuration, and the results are checked to be
 bit-identical. The workers are :class:`~torch_pepper.envs.nao.NaoRolloutPool`'s own
 processes, each running whole episodes.
+
+Physics-only time: pybullet's ``stepSimulation`` is wrapped with a timer in this process,
+so the in-process runs report the seconds spent inside the physics engine. Worker ``i`` of
+2 simulates the episodes ``i * c .. (i + 1) * c - 1`` (``c = ceil(rollouts / 2)``), so each
+share is also run in this process; the slower share's physics time is the floor of a
+2-worker iteration on an ideal machine. Two processes do not run at twice the speed of one
+on every host (shared cores, frequency limits), so the host's own speed-up of two
+CPU-bound Python processes over one is measured first and printed beside it.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import multiprocessing as mp
 import os
 import statistics
 import time
 
 import torch
 
-from torch_pepper.envs.nao import NaoOneLegEnv, NaoRolloutPool
+from torch_pepper.envs.nao import NaoOneLegEnv, NaoRolloutPool, NaoSimSettings, import_pybullet
+
+
+def _spin(n: int) -> float:
+    t0 = time.perf_counter()
+    x = 0
+    for i in range(n):
+        x += i
+    return time.perf_counter() - t0
+
+
+def host_speedup(n: int = 6_000_000) -> float:
+    """How much more CPU-bound work two processes finish per second than one, on this host."""
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(2) as pool:
+        pool.map(_spin, [1000, 1000])  # start both
+        alone = min(pool.apply(_spin, (n,)) for _ in range(2))
+        together = max(pool.map(_spin, [n, n]))
+    return 2 * alone / together
+
+
+class PhysicsClock:
+    """Wraps ``pybullet.stepSimulation`` in this process and sums the seconds spent in it."""
+
+    def __init__(self) -> None:
+        self.p = import_pybullet()
+        self.step = self.p.stepSimulation
+        self.seconds = 0.0
+
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return self.step(*args, **kwargs)
+            finally:
+                self.seconds += time.perf_counter() - t0
+
+        self.p.stepSimulation = timed
+
+    def measure(self, fn, *args):
+        """``(wall seconds, physics seconds, result)`` of ``fn(*args)``."""
+        before, t0 = self.seconds, time.perf_counter()
+        out = fn(*args)
+        return time.perf_counter() - t0, self.seconds - before, out
+
+    def close(self) -> None:
+        self.p.stepSimulation = self.step
 
 
 def _time(fn, thetas):
@@ -36,37 +92,58 @@ def main(argv=None) -> None:
     ap.add_argument("--rollouts", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--init-variance", type=float, default=0.01)
+    ap.add_argument("--solver-iterations", type=int, default=NaoSimSettings().solver_iterations,
+                    help="pybullet's numSolverIterations (the task's default: %(default)s)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    print(f"{args.rollouts} rollouts per iteration, {os.cpu_count()} CPU cores")
+    settings = NaoSimSettings(solver_iterations=args.solver_iterations)
+    print(f"{args.rollouts} rollouts per iteration, {os.cpu_count()} CPU cores, "
+          f"{settings.solver_iterations} solver iterations")
+    print(f"host: 2 CPU-bound processes run {host_speedup():.2f}x as fast as 1")
     g = torch.Generator().manual_seed(args.seed)
     thetas = [torch.randn(args.rollouts, 26, 2, generator=g) * args.init_variance**0.5
               for _ in range(args.repeats)]
 
-    env = NaoOneLegEnv([args.rollouts])
-    t_in, all_in, ref = _time(env.episode, thetas)
+    clock = PhysicsClock()
+    env = NaoOneLegEnv([args.rollouts], settings=settings)
+    runs = [clock.measure(env.episode, th) for th in thetas]
+    ref = runs[-1][2]
+    t_in = statistics.median(r[0] for r in runs)
+    phys = statistics.median(r[1] for r in runs)
     fallen = ref["next", "fallen"].any(-2).float().mean().item()
-    print(f"in-process : {t_in:6.2f} s/iteration  (runs {', '.join(f'{t:.2f}' for t in all_in)}; "
-          f"{fallen:.0%} of the last draw fell)")
+    print(f"in-process : {t_in:6.2f} s/iteration, {phys:.2f} s of it physics ({phys / t_in:.0%}; runs "
+          f"{', '.join(f'{r[0]:.2f}' for r in runs)}; {fallen:.0%} of the last draw fell)")
     env.close()
+    c = math.ceil(args.rollouts / 2)
+    shares = []
+    for lo in range(0, args.rollouts, c):
+        part = NaoOneLegEnv([min(c, args.rollouts - lo)], settings=settings)
+        shares.append(statistics.median(clock.measure(part.episode, th[lo:lo + c])[1] for th in thetas))
+        part.close()
+    floor = max(shares)
+    clock.close()
+    print(f"physics of each 2-worker share: {', '.join(f'{s:.2f}' for s in shares)} s "
+          f"(floor of a 2-worker iteration {floor:.2f} s)")
 
     medians = {}
     for workers in (1, 2):
-        with NaoRolloutPool(workers=workers) as pool:
+        with NaoRolloutPool(workers=workers, settings=settings) as pool:
             t0 = time.perf_counter()
             pool.start(args.rollouts)
             t_start = time.perf_counter() - t0
-            med, runs, out = _time(pool.episode, thetas)
+            med, times, out = _time(pool.episode, thetas)
             same = all(torch.equal(ref[k], out[k]) for k in ref.keys(True, True))
             t0 = time.perf_counter()
             pool.episode(thetas[-1][:1])  # one mean policy: idle padded slots, no restart
             t_mean = time.perf_counter() - t0
         medians[workers] = med
-        print(f"{workers} worker(s): {med:6.2f} s/iteration  (runs {', '.join(f'{t:.2f}' for t in runs)}; "
+        print(f"{workers} worker(s): {med:6.2f} s/iteration  (runs {', '.join(f'{t:.2f}' for t in times)}; "
               f"start-up {t_start:.1f} s; one mean-policy episode {t_mean:.2f} s; "
               f"bit-identical to in-process: {same})")
-    print(f"speed-up of 2 workers over 1: {medians[1] / medians[2]:.2f}x")
+    print(f"speed-up of 2 workers over 1: {medians[1] / medians[2]:.2f}x; 2 workers take "
+          f"{medians[2] / floor:.2f}x the physics floor {floor:.2f} s and {medians[2] / phys:.2f}x the "
+          f"in-process physics time {phys:.2f} s")
 
 
 if __name__ == "__main__":

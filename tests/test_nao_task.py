@@ -29,13 +29,15 @@ def test_tiny_nao_command_writes_results_and_figures(tmp_path):
     assert res["task"] == "nao" and res["config"]["iterations"] == 2 and res["config"]["rollouts"] == 6
     e = res["algorithms"]["pepper"]
     for key in ("return_mean", "return_std", "left_foot_height_mean", "head_height_mean", "fallen_mean",
-                "held_seconds_mean", "latent_dim"):
+                "held_seconds_mean", "success_mean", "latent_dim"):
         assert len(e[key]) == 3, key  # index 0 = before any update
+    assert e["successes"] == {str(i): round(share) for i, share in enumerate(e["success_mean"])}
+    assert e["successes"]["2"] == sum(nao_task.successes(e["final"])) and e["successes"]["0"] == 0
     assert set(e["final"]) >= {"return", "left_foot_height", "held_seconds", "fallen", "head_height"}
     assert len(e["final"]["return"]) == 1 and e["seconds"] > 0
     assert e["fallen_mean"][0] == 0.0 and 0.45 < e["head_height_mean"][0] < 0.6  # M = 0 stands
     assert abs(e["left_foot_height_mean"][0]) < 3e-3
-    for name in ("final_pose.png", "first_iterations.png", "grid.png"):
+    for name in ("successes.png", "final_pose.png", "first_iterations.png", "grid.png"):
         assert (tmp_path / name).stat().st_size > 5_000, name
 
 
@@ -45,8 +47,9 @@ def test_env_adapter_any_leading_shape_and_successes():
     td = env.episode(theta)
     assert td.batch_size == torch.Size([2, 1, 1, 5]) and td.names[-1] == "time"
     m = nao_task.metrics(td, None)
-    assert set(m) == {"left_foot_height", "head_height", "fallen", "held_seconds"}
+    assert set(m) == {"left_foot_height", "head_height", "fallen", "held_seconds", "success"}
     assert all(v.shape == (2, 1) for v in m.values())
+    assert m["success"].eq(0).all()  # standing still lifts nothing
     assert nao_task.successes({"left_foot_height": [0.04, 0.04, 0.02], "held_seconds": [1.5, 0.5, 2.0],
                                "fallen": [0.0, 0.0, 0.0]}) == [True, False, False]
     env.close()
@@ -64,6 +67,23 @@ def test_one_success_rule_on_floats_arrays_and_tensors():
     t = succeeded(torch.tensor(foot), torch.tensor(held), torch.tensor(fallen))
     assert t.dtype == torch.bool and t.tolist() == expected
     assert nao_task.successes({"left_foot_height": foot, "held_seconds": held, "fallen": fallen}) == expected
+
+
+def test_success_counts_and_their_figure(tmp_path):
+    """Counts per iteration from the per-iteration share; the figure pools the trials of several
+    runs, its band the Wilson interval (inside [0, 1], not empty at 0 or n of n)."""
+    from torch_pepper.plotting.nao import plot_successes, wilson_interval
+
+    entry = {"success_mean": [0.0, 0.1, 0.3, 0.8]}
+    assert nao_task.success_counts(entry, 10) == {"0": 0, "1": 1, "2": 3, "3": 8}
+    low, high = wilson_interval([0, 5, 10], 10)
+    assert low[0] == 0.0 and 0.2 < high[0] < 0.35 and high[2] == 1.0 and 0.65 < low[2] < 0.8
+    assert abs(low[1] + high[1] - 1.0) < 1e-12  # symmetric about 1/2
+    runs = [{"config": {"seed": s, "trials": 10, "rollouts": 20},
+             "algorithms": {"pepper": {"successes": nao_task.success_counts(entry, 10)}}} for s in (0, 1)]
+    assert plot_successes(runs, tmp_path / "s.png").stat().st_size > 5_000
+    with pytest.raises(ValueError, match="at least one run"):
+        plot_successes([], tmp_path / "t.png")
 
 
 def test_short_learning_run_improves_the_return():

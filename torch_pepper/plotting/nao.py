@@ -10,10 +10,10 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
-from .curves import pyplot, save_figure
+from .curves import COLORS, DASHED, pyplot, save_figure
 
-__all__ = ["FIGURE_TRIALS", "FIRST_ITERATIONS", "GRID_ITERATIONS", "plot_pose_figures", "pose_title",
-           "save_pose_grid"]
+__all__ = ["FIGURE_TRIALS", "FIRST_ITERATIONS", "GRID_ITERATIONS", "plot_pose_figures", "plot_successes",
+           "pose_title", "save_pose_grid", "wilson_interval"]
 
 #: Fig. 4.8's iterations.
 GRID_ITERATIONS = (1, 5, 10, 15)
@@ -84,3 +84,65 @@ def plot_pose_figures(means: Mapping[int, object], out: Path, pose: Callable) ->
     written.append(figure("grid.png", [means[i][b] for b in range(trials) for i in its],
                           [f"trial {b}, it. {i}" for b in range(trials) for i in its], ncols=len(its)))
     return written
+
+
+def wilson_interval(successes, n: int, z: float = 1.96):
+    """The Wilson score interval (95 % at ``z = 1.96``) of a success share: ``successes`` of
+    ``n`` trials (a number or an array of them) -> ``(low, high)`` arrays in [0, 1].
+
+    Unlike mean +- std of 0/1 outcomes it stays within [0, 1] and is not empty at 0 of n.
+
+    >>> [round(float(x), 3) for x in wilson_interval(0, 10)]
+    [0.0, 0.278]
+    """
+    import numpy as np
+
+    k = np.asarray(successes, dtype=np.float64)
+    share = k / n
+    centre = (share + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(share * (1 - share) / n + z * z / (4 * n * n))
+    return np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, 0.0, 1.0)
+
+
+def plot_successes(runs: Sequence[Mapping], path, *, algos: Sequence[str] | None = None,
+                   mark: int | None = 5) -> Path:
+    """The share of trials whose mean policy succeeds after each iteration, per algorithm:
+    the share over every trial of ``runs`` (the ``results.json`` dicts of ``torch-pepper nao``
+    runs, e.g. one per seed, each entry with ``"successes"``) as a line, its 95 % Wilson
+    interval (:func:`wilson_interval`) as the band; ``mark``: a dotted line at that iteration
+    (the thesis's first policy, learned within 5). Written atomically; returns ``path``.
+    """
+    import numpy as np
+
+    runs = list(runs)
+    if not runs:
+        raise ValueError("plot_successes needs the results of at least one run")
+    names = list(algos) if algos is not None else list(dict.fromkeys(a for r in runs for a in r["algorithms"]))
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    seeds = sorted({r["config"].get("seed") for r in runs})
+    for name in names:
+        have = [r for r in runs if name in r["algorithms"] and r["algorithms"][name].get("successes")]
+        if not have:
+            continue
+        length = min(len(r["algorithms"][name]["successes"]) for r in have)
+        counts = np.sum([[r["algorithms"][name]["successes"][str(i)] for i in range(length)] for r in have], 0)
+        n = sum(r["config"]["trials"] for r in have)
+        it = np.arange(length)
+        low, high = wilson_interval(counts, n)
+        c = COLORS.get(name)
+        ax.plot(it, counts / n, color=c, lw=2, ls="--" if name in DASHED else "-", label=f"{name} ({n} trials)")
+        ax.fill_between(it, low, high, color=c, alpha=0.15, lw=0)
+    if mark is not None:
+        ax.axvline(mark, color="0.5", ls=":", lw=1)
+    ax.set_xlabel(f"iteration ({runs[0]['config']['rollouts']} rollouts each)")
+    ax.set_ylabel("share of trials standing on one leg")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(f"NAO: mean policy lifts the left sole >= 3 cm for >= 1 s (seeds {', '.join(map(str, seeds))})",
+                 fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    save_figure(fig, path)
+    return path

@@ -9,9 +9,10 @@ reward and the action-to-joint map are documented in :mod:`torch_pepper.envs.nao
 
 A trial succeeds when its final mean policy lifts the left sole at least 3 cm
 (``final.left_foot_height``), holds it there at least 1 s (``final.held_seconds``) and does
-not fall (``final.fallen``): :func:`torch_pepper.envs.nao.succeeded`, the one rule.
+not fall (``final.fallen``): :func:`torch_pepper.envs.nao.succeeded`, the one rule, recorded after
+every iteration as the metric ``success``.
 ``results.json`` also gets, per algorithm, ``"successes"``: the number of successful
-trials after iterations 1..5, 10, 15 and the last.
+trials after every iteration (from the per-iteration ``success_mean``).
 
 Measured (``torch-pepper nao --trials 10``, seed 0, 2 workers on 2 shared CPU cores,
 1302 s, ~4.1 s per 20 rollouts): successes after iterations 1, 2, 3, 4, 5, 10, 15, 30:
@@ -20,8 +21,9 @@ hold (mean 7.3 cm); of the two others one mean policy falls, one does not lift. 
 the reward's 6 cm cap (``height_cap``) the same run had 4/10 at iteration 16, three mean
 policies falling. After 5 iterations 3 of 10 trials succeed.
 
-Figures (pybullet TinyRenderer, the pose at the end of the hold; laid out by
-:mod:`torch_pepper.plotting.nao`): ``final_pose.png`` (Fig. 4.5/4.6, the final mean policy
+Figures (laid out by :mod:`torch_pepper.plotting.nao`): ``successes.png``, the share of
+trials that succeed after each iteration per algorithm (95 % Wilson band); and, rendered by
+pybullet's TinyRenderer at the end of the hold, ``final_pose.png`` (Fig. 4.5/4.6, the final mean policy
 of up to 4 trials), ``first_iterations.png`` (Fig. 4.7, trial 0 after iterations 1-5),
 ``grid.png`` (Fig. 4.8, iterations 1, 5, 10, 15 of up to 4 trials), from the means that
 :class:`PoseRecorder` keeps (``Task.on_iteration``; checkpointed, so a resumed run draws the
@@ -37,7 +39,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ..envs.nao import JOINT_NAMES, NUM_FEATURES, NaoOneLegEnv, NaoRolloutPool, NaoSimSettings, succeeded
-from ..plotting.nao import FIRST_ITERATIONS, GRID_ITERATIONS, plot_pose_figures
+from ..plotting.nao import FIRST_ITERATIONS, GRID_ITERATIONS, plot_pose_figures, plot_successes
 from ..runner import IterationHook, Task, run_task
 from ..storage import atomic_write_json
 
@@ -121,16 +123,20 @@ def metrics(td: TensorDictBase, search) -> dict[str, torch.Tensor]:
     ``left_foot_height`` (m, lowest point of the left sole above the ground at the end of the
     hold; at the fall for a faller), ``head_height`` (m), ``fallen`` (0/1) and
     ``held_seconds`` (the longest time the left sole stayed >= 3 cm up during the 2 s hold,
-    0 after a fall), each ``(*B,)``.
+    0 after a fall) and ``success`` (0/1, :func:`~torch_pepper.envs.nao.succeeded` of the
+    three), each ``(*B,)``. Their per-iteration means over trials are in ``results.json``
+    (``success_mean``: the share of trials that succeed after each iteration).
     """
     nxt = td["next"]
     last = lambda key: nxt[key][..., 0, -1, 0].to(torch.float64)  # noqa: E731 - padded steps repeat the end
-    return {
+    out = {
         "left_foot_height": last("left_foot_height"),
         "head_height": last("head_height"),
         "fallen": nxt["fallen"][..., 0, :, 0].any(-1).to(torch.float64),
         "held_seconds": last("held_seconds"),
     }
+    out["success"] = succeeded(out["left_foot_height"], out["held_seconds"], out["fallen"]).to(torch.float64)
+    return out
 
 
 def successes(final: dict) -> list[bool]:
@@ -142,11 +148,11 @@ def successes(final: dict) -> list[bool]:
 
 
 class PoseRecorder(IterationHook):
-    """``Task.on_iteration`` hook: keeps the mean policies the figures and success counts use.
+    """``Task.on_iteration`` hook: keeps the mean policies the pose figures use.
 
     ``means[algo][iteration]``: ``(trials, 26, 2)`` after that iteration, for iterations
     1..5, 10, 15 and the last one. Checkpointed by the runner (:meth:`state_dict`), so a
-    resumed run, also of a finished run, rebuilds the same figures and counts.
+    resumed run, also of a finished run, rebuilds the same figures.
     """
 
     def __init__(self, iterations: int) -> None:
@@ -171,20 +177,15 @@ def make_task(workers: int = 2, *, settings: NaoSimSettings | None = None, on_it
                 feature_dim=NUM_FEATURES, metrics=metrics, on_iteration=on_iteration)
 
 
-def success_counts(task: Task, recorder: PoseRecorder, algo: str) -> dict[str, int]:
-    """How many trials' mean policies succeed after each recorded iteration (1..5, 10, 15, last)."""
-    means = recorder.means.get(algo, {})
-    if not means:
-        return {}
-    its = sorted(means)
-    theta = torch.stack([means[i] for i in its])  # (iterations, trials, 26, 2)
-    m = metrics(task.env.episode(theta.unsqueeze(-3)).flatten(0, 1), None)  # [its * trials]
-    ok = succeeded(m["left_foot_height"], m["held_seconds"], m["fallen"]).reshape(len(its), -1)
-    return {str(i): int(ok[j].sum()) for j, i in enumerate(its)}
+def success_counts(entry: dict, trials: int) -> dict[str, int]:
+    """How many of ``trials`` trials' mean policies succeed after each iteration (``"0"`` =
+    before any update), from a results entry's per-iteration ``success_mean``."""
+    return {str(i): round(share * trials) for i, share in enumerate(entry.get("success_mean", []))}
 
 
 def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, workers: int = 2) -> dict:
-    """``torch-pepper nao``: results.json, final_pose.png, first_iterations.png, grid.png in ``out``.
+    """``torch-pepper nao``: results.json, successes.png, final_pose.png, first_iterations.png,
+    grid.png in ``out``.
 
     A worker failure is retried once with fresh workers (a warning on stderr); a second
     failure stops the run with the results so far in ``results.json`` (its ``"error"``
@@ -202,9 +203,10 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, w
         results = run_task(task, cfg, out, progress=progress, resume=resume, logger=logger)  # saves a broken run itself
         if task.env.failures:
             results["recovered_failures"] = list(task.env.failures)
-        for name in recorder.means:
-            results["algorithms"][name]["successes"] = success_counts(task, recorder, name)
+        for entry in results["algorithms"].values():
+            entry["successes"] = success_counts(entry, cfg.trials)
         atomic_write_json(out / "results.json", results)
+        plot_successes([results], out / "successes.png")
         algo = "pepper" if "pepper" in recorder.means else next(iter(recorder.means), None)
         if algo is not None:
             plot_pose_figures(recorder.means[algo], out, task.env.pose)

@@ -126,6 +126,9 @@ class NaoSim:
         self.feet = {self.l_foot, self.r_foot}
         for link in (self.l_foot, self.r_foot):
             p.changeDynamics(self.robot, link, lateralFriction=s.friction, **k)
+        n = len(self.joint_ids)  # the motors' fixed arguments, built once (a command per physics step)
+        self._motor = dict(forces=self.effort.tolist(), positionGains=[s.position_gain] * n,
+                           velocityGains=[s.velocity_gain] * n, physicsClientId=cid)
         inert = p.getDynamicsInfo(self.robot, -1, **k)
         self._base_inertial = (inert[3], inert[4])  # link-frame pose of the base inertial frame
         self._settle()
@@ -224,12 +227,8 @@ class NaoSim:
         return q
 
     def _command(self, q: np.ndarray) -> None:
-        n, s = len(self.joint_ids), self.settings
-        p.setJointMotorControlArray(
-            self.robot, self.joint_ids, p.POSITION_CONTROL, targetPositions=q.tolist(),
-            forces=self.effort.tolist(), positionGains=[s.position_gain] * n,
-            velocityGains=[s.velocity_gain] * n, **self._k(),
-        )
+        p.setJointMotorControlArray(self.robot, self.joint_ids, p.POSITION_CONTROL, targetPositions=q.tolist(),
+                                    **self._motor)
 
     def _move(self, q0: np.ndarray, q1: np.ndarray) -> tuple[int, bool, bool]:
         """Ramp the motor targets from ``q0`` to ``q1`` (minimum jerk) over one movement step.
