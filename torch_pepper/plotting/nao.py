@@ -121,25 +121,33 @@ def plot_successes(runs: Sequence[Mapping], path, *, algos: Sequence[str] | None
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     seeds = sorted({r["config"].get("seed") for r in runs})
+    drawn = 0
     for name in names:
-        have = [r for r in runs if name in r["algorithms"] and r["algorithms"][name].get("successes")]
+        have = [r for r in runs if r["algorithms"].get(name, {}).get("successes")]
         if not have:
             continue
-        length = min(len(r["algorithms"][name]["successes"]) for r in have)
-        counts = np.sum([[r["algorithms"][name]["successes"][str(i)] for i in range(length)] for r in have], 0)
+        per_run = [{int(i): c for i, c in r["algorithms"][name]["successes"].items()} for r in have]
+        its = sorted(set.intersection(*(set(h) for h in per_run)))  # the iterations every run recorded
+        counts = np.array([sum(h[i] for h in per_run) for i in its], dtype=np.float64)
         n = sum(r["config"]["trials"] for r in have)
-        it = np.arange(length)
         low, high = wilson_interval(counts, n)
         c = COLORS.get(name)
-        ax.plot(it, counts / n, color=c, lw=2, ls="--" if name in DASHED else "-", label=f"{name} ({n} trials)")
-        ax.fill_between(it, low, high, color=c, alpha=0.15, lw=0)
+        ax.plot(its, counts / n, color=c, lw=2, ls="--" if name in DASHED else "-",
+                marker="." if len(its) < 12 else None, label=f"{name} ({n} trials)")
+        ax.fill_between(its, low, high, color=c, alpha=0.15, lw=0)
+        drawn += 1
+    if not drawn:
+        pyplot().close(fig)
+        raise ValueError("none of these runs has per-iteration success counts (\"successes\" in results.json) "
+                         "for the algorithms asked for")
     if mark is not None:
         ax.axvline(mark, color="0.5", ls=":", lw=1)
     ax.set_xlabel(f"iteration ({runs[0]['config']['rollouts']} rollouts each)")
     ax.set_ylabel("share of trials standing on one leg")
     ax.set_ylim(-0.02, 1.02)
-    ax.set_title(f"NAO: mean policy lifts the left sole >= 3 cm for >= 1 s (seeds {', '.join(map(str, seeds))})",
-                 fontsize=9)
+    ax.set_title(f"NAO: mean policy lifts the left sole >= 3 cm for >= 1 s "
+                 f"(seed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))})", fontsize=9)
+    ax.xaxis.get_major_locator().set_params(integer=True)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
