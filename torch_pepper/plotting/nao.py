@@ -109,8 +109,9 @@ def plot_successes(runs: Sequence[Mapping], path, *, algos: Sequence[str] | None
     """The share of trials whose mean policy succeeds after each iteration, per algorithm:
     the share over every trial of ``runs`` (the ``results.json`` dicts of ``torch-pepper nao``
     runs, e.g. one per seed, each entry with ``"successes"``) as a line, its 95 % Wilson
-    interval (:func:`wilson_interval`) as the band; ``mark``: a dotted line at that iteration
-    (the thesis's first policy, learned within 5). Written atomically; returns ``path``.
+    interval (:func:`wilson_interval`) as the band; below it, where the entries have
+    ``fallen_mean``, the share of mean policies that fell. ``mark``: a dotted line at that
+    iteration (the thesis's first policy, learned within 5). Written atomically; returns ``path``.
     """
     import numpy as np
 
@@ -119,7 +120,7 @@ def plot_successes(runs: Sequence[Mapping], path, *, algos: Sequence[str] | None
         raise ValueError("plot_successes needs the results of at least one run")
     names = list(algos) if algos is not None else list(dict.fromkeys(a for r in runs for a in r["algorithms"]))
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    fig, (ax, low_ax) = plt.subplots(2, 1, figsize=(6.4, 4.8), sharex=True, height_ratios=(3, 1))
     seeds = sorted({r["config"].get("seed") for r in runs})
     drawn = 0
     for name in names:
@@ -135,14 +136,22 @@ def plot_successes(runs: Sequence[Mapping], path, *, algos: Sequence[str] | None
         ax.plot(its, counts / n, color=c, lw=2, ls="--" if name in DASHED else "-",
                 marker="." if len(its) < 12 else None, label=f"{name} ({n} trials)")
         ax.fill_between(its, low, high, color=c, alpha=0.15, lw=0)
+        if all("fallen_mean" in r["algorithms"][name] for r in have):
+            length = min(len(r["algorithms"][name]["fallen_mean"]) for r in have)
+            fell = sum(np.asarray(r["algorithms"][name]["fallen_mean"][:length]) * r["config"]["trials"] for r in have)
+            low_ax.plot(np.arange(length), fell / n, color=c, lw=1.5, ls="--" if name in DASHED else "-")
         drawn += 1
     if not drawn:
         pyplot().close(fig)
         raise ValueError("none of these runs has per-iteration success counts (\"successes\" in results.json) "
                          "for the algorithms asked for")
     if mark is not None:
-        ax.axvline(mark, color="0.5", ls=":", lw=1)
-    ax.set_xlabel(f"iteration ({runs[0]['config']['rollouts']} rollouts each)")
+        for a in (ax, low_ax):
+            a.axvline(mark, color="0.5", ls=":", lw=1)
+    low_ax.set_xlabel(f"iteration ({runs[0]['config']['rollouts']} rollouts each)")
+    low_ax.set_ylabel("fallen", fontsize=8)
+    low_ax.set_ylim(-0.02, max(0.5, low_ax.get_ylim()[1]))
+    low_ax.grid(alpha=0.3)
     ax.set_ylabel("share of trials standing on one leg")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(f"NAO: mean policy lifts the left sole >= 3 cm for >= 1 s "
