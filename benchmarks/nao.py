@@ -1,14 +1,16 @@
 """Time one NAO iteration (20 rollouts) in-process and with 1 and 2 worker processes, against
 the physics-only time of the same rollouts.
 
-    python benchmarks/nao.py [--rollouts 20] [--repeats 3] [--init-variance 0.01] [--solver-iterations 50]
+    python benchmarks/nao.py [--rollouts 20] [--repeats 5] [--init-variance 0.01] [--solver-iterations 50]
 
 Each "iteration" is one ``episode`` call on ``rollouts`` parameter draws
 ``theta ~ N(0, s0)`` (s0 in rad^2 per entry), the cost of one PePPER iteration's sampling
 (the EM update itself is negligible). Worker start-up is excluded (done once per run).
 The same draws are used for every configuration, and the results are checked to be
 bit-identical. The workers are :class:`~torch_pepper.envs.nao.NaoRolloutPool`'s own
-processes, each running whole episodes.
+processes, each running whole episodes. Every time is the best of ``--repeats`` calls
+(each call on its own draw): on a shared host the other calls measure the neighbours, so
+the ratios are taken between best times; the median is printed beside it.
 
 Physics-only time: pybullet's ``stepSimulation`` is wrapped with a timer in this process,
 so the in-process runs report the seconds spent inside the physics engine. Worker ``i`` of
@@ -84,13 +86,13 @@ def _time(fn, thetas):
         t0 = time.perf_counter()
         out = fn(th)
         times.append(time.perf_counter() - t0)
-    return statistics.median(times), times, out
+    return min(times), times, out
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rollouts", type=int, default=20)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--init-variance", type=float, default=0.01)
     ap.add_argument("--solver-iterations", type=int, default=NaoSimSettings().solver_iterations,
                     help="pybullet's numSolverIterations (the task's default: %(default)s)")
@@ -109,40 +111,40 @@ def main(argv=None) -> None:
     env = NaoOneLegEnv([args.rollouts], settings=settings)
     runs = [clock.measure(env.episode, th) for th in thetas]
     ref = runs[-1][2]
-    t_in = statistics.median(r[0] for r in runs)
-    phys = statistics.median(r[1] for r in runs)
+    best = min(runs, key=lambda r: r[0])
+    t_in, phys = best[0], best[1]
     fallen = ref["next", "fallen"].any(-2).float().mean().item()
-    print(f"in-process : {t_in:6.2f} s/iteration, {phys:.2f} s of it physics ({phys / t_in:.0%}; runs "
-          f"{', '.join(f'{r[0]:.2f}' for r in runs)}; {fallen:.0%} of the last draw fell)")
+    print(f"in-process : {t_in:6.2f} s/iteration, {phys:.2f} s of it physics ({phys / t_in:.0%}; median "
+          f"{statistics.median(r[0] for r in runs):.2f} s; {fallen:.0%} of the last draw fell)")
     env.close()
     c = math.ceil(args.rollouts / 2)
     shares = []
     for lo in range(0, args.rollouts, c):
         part = NaoOneLegEnv([min(c, args.rollouts - lo)], settings=settings)
-        shares.append(statistics.median(clock.measure(part.episode, th[lo:lo + c])[1] for th in thetas))
+        shares.append(min(clock.measure(part.episode, th[lo:lo + c])[1] for th in thetas))
         part.close()
     floor = max(shares)
     clock.close()
     print(f"physics of each 2-worker share: {', '.join(f'{s:.2f}' for s in shares)} s "
           f"(floor of a 2-worker iteration {floor:.2f} s)")
 
-    medians = {}
+    best_of = {}
     for workers in (1, 2):
         with NaoRolloutPool(workers=workers, settings=settings) as pool:
             t0 = time.perf_counter()
             pool.start(args.rollouts)
             t_start = time.perf_counter() - t0
-            med, times, out = _time(pool.episode, thetas)
+            fastest, times, out = _time(pool.episode, thetas)
             same = all(torch.equal(ref[k], out[k]) for k in ref.keys(True, True))
             t0 = time.perf_counter()
             pool.episode(thetas[-1][:1])  # one mean policy: idle padded slots, no restart
             t_mean = time.perf_counter() - t0
-        medians[workers] = med
-        print(f"{workers} worker(s): {med:6.2f} s/iteration  (runs {', '.join(f'{t:.2f}' for t in times)}; "
+        best_of[workers] = fastest
+        print(f"{workers} worker(s): {fastest:6.2f} s/iteration  (median {statistics.median(times):.2f} s; "
               f"start-up {t_start:.1f} s; one mean-policy episode {t_mean:.2f} s; "
               f"bit-identical to in-process: {same})")
-    print(f"speed-up of 2 workers over 1: {medians[1] / medians[2]:.2f}x; 2 workers take "
-          f"{medians[2] / floor:.2f}x the physics floor {floor:.2f} s and {medians[2] / phys:.2f}x the "
+    print(f"speed-up of 2 workers over 1: {best_of[1] / best_of[2]:.2f}x; 2 workers take "
+          f"{best_of[2] / floor:.2f}x the physics floor {floor:.2f} s and {best_of[2] / phys:.2f}x the "
           f"in-process physics time {phys:.2f} s")
 
 

@@ -84,6 +84,9 @@ def test_success_counts_and_their_figure(tmp_path):
     assert plot_successes(runs, tmp_path / "s.png").stat().st_size > 5_000
     with pytest.raises(ValueError, match="at least one run"):
         plot_successes([], tmp_path / "t.png")
+    with pytest.raises(ValueError, match="none of these runs has per-iteration success counts"):
+        plot_successes(runs, tmp_path / "u.png", algos=["pibb"])
+    assert not (tmp_path / "t.png").exists() and not (tmp_path / "u.png").exists()
 
 
 def test_short_learning_run_improves_the_return():

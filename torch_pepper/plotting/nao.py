@@ -138,11 +138,12 @@ def plot_successes(runs: Sequence[Mapping], path, *, algos: Sequence[str] | None
         ax.fill_between(its, low, high, color=c, alpha=0.15, lw=0)
         if all("fallen_mean" in r["algorithms"][name] for r in have):
             length = min(len(r["algorithms"][name]["fallen_mean"]) for r in have)
-            fell = sum(np.asarray(r["algorithms"][name]["fallen_mean"][:length]) * r["config"]["trials"] for r in have)
+            fell = sum(np.asarray(r["algorithms"][name]["fallen_mean"][:length]) * r["config"]["trials"]
+                       for r in have)  # mean policies fallen, per iteration
             low_ax.plot(np.arange(length), fell / n, color=c, lw=1.5, ls="--" if name in DASHED else "-")
         drawn += 1
     if not drawn:
-        pyplot().close(fig)
+        plt.close(fig)
         raise ValueError("none of these runs has per-iteration success counts (\"successes\" in results.json) "
                          "for the algorithms asked for")
     if mark is not None:

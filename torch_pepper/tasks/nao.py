@@ -14,12 +14,13 @@ every iteration as the metric ``success``.
 ``results.json`` also gets, per algorithm, ``"successes"``: the number of successful
 trials after every iteration (from the per-iteration ``success_mean``).
 
-Measured (``torch-pepper nao --trials 10``, seed 0, 2 workers on 2 shared CPU cores,
-1302 s, ~4.1 s per 20 rollouts): successes after iterations 1, 2, 3, 4, 5, 10, 15, 30:
-0, 0, 1, 1, 3, 5, 6, **8 of 10**; the 8 hold the sole 5.4-9.1 cm up for the whole 2 s
-hold (mean 7.3 cm); of the two others one mean policy falls, one does not lift. Without
-the reward's 6 cm cap (``height_cap``) the same run had 4/10 at iteration 16, three mean
-policies falling. After 5 iterations 3 of 10 trials succeed.
+Measured (``torch-pepper nao --algos pepper-adaptive,pepper --trials 10``, 2 workers on 2
+shared CPU cores, ~36 s per iteration of 200 rollouts): ``pepper`` succeeds after
+iterations 1, 2, 3, 4, 5, 10, 15, 20, 25, 30 in 0, 0, 1, 1, 3, 5, 6, 7, 7, **8 of 10**
+(seed 0) and 0, 1, 2, 2, 3, 6, 6, 4, 8, **8** (seed 1); every success holds the sole up for
+the whole 2 s hold, and in most iterations some mean policy falls (16 and 19 of 30).
+Without the reward's 6 cm cap (``height_cap``) seed 0 had 4/10 at iteration 16, three mean
+policies falling.
 
 Figures (laid out by :mod:`torch_pepper.plotting.nao`): ``successes.png``, the share of
 trials that succeed after each iteration per algorithm (95 % Wilson band); and, rendered by
