@@ -80,15 +80,6 @@ class PhysicsClock:
         self.p.stepSimulation = self.step
 
 
-def _time(fn, thetas):
-    out, times = None, []
-    for th in thetas:
-        t0 = time.perf_counter()
-        out = fn(th)
-        times.append(time.perf_counter() - t0)
-    return min(times), times, out
-
-
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rollouts", type=int, default=20)
@@ -124,7 +115,6 @@ def main(argv=None) -> None:
         shares.append(min(clock.measure(part.episode, th[lo:lo + c])[1] for th in thetas))
         part.close()
     floor = max(shares)
-    clock.close()
     print(f"physics of each 2-worker share: {', '.join(f'{s:.2f}' for s in shares)} s "
           f"(floor of a 2-worker iteration {floor:.2f} s)")
 
@@ -134,7 +124,9 @@ def main(argv=None) -> None:
             t0 = time.perf_counter()
             pool.start(args.rollouts)
             t_start = time.perf_counter() - t0
-            fastest, times, out = _time(pool.episode, thetas)
+            calls = [clock.measure(pool.episode, th) for th in thetas]  # the physics runs in the workers
+            times, out = [c[0] for c in calls], calls[-1][2]
+            fastest = min(times)
             same = all(torch.equal(ref[k], out[k]) for k in ref.keys(True, True))
             t0 = time.perf_counter()
             pool.episode(thetas[-1][:1])  # one mean policy: idle padded slots, no restart
@@ -146,6 +138,7 @@ def main(argv=None) -> None:
     print(f"speed-up of 2 workers over 1: {best_of[1] / best_of[2]:.2f}x; 2 workers take "
           f"{best_of[2] / floor:.2f}x the physics floor {floor:.2f} s and {best_of[2] / phys:.2f}x the "
           f"in-process physics time {phys:.2f} s")
+    clock.close()
 
 
 if __name__ == "__main__":
