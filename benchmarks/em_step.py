@@ -6,7 +6,10 @@ Reports, in one process on one thread:
 - the update's arithmetic (flops counted from the shapes) against this machine's measured
   matmul throughput: how far the update is from the arithmetic limit;
 - ``pepper-adaptive``'s update (REPS with feature credit over all 50 rollouts: one REPS
-  temperature per learner and step, found by bisection) against the top-k one.
+  temperature per learner and step, found by bisection) against the top-k one;
+- the same update under a binding step control (``kl_bound`` and ``entropy_loss`` so tight
+  that every learner's share of the old distribution is found by bisection, the worst case)
+  against the plain ``pepper-adaptive`` one.
 
     python benchmarks/em_step.py [--threads 1] [--device cpu]
 """
@@ -96,10 +99,16 @@ def main() -> None:
         pol.load_state_dict(state)
         PePPERLoss(pol, weighting="reps", credit="features", exploration_centre=0.5).em_step(td)
 
+    def bounded():
+        pol.load_state_dict(state)
+        PePPERLoss(pol, weighting="reps", credit="features", exploration_centre=0.5, kl_bound=1e-3,
+                   entropy_loss=1e-3).em_step(td)
+
     credit = feature_credit(td["next", "reward"][..., 0], phi).transpose(-1, -2)  # (B, T, H)
     t_batch = timeit(batched, args.repeat, sync)
     t_adaptive = timeit(adaptive, args.repeat, sync)
     t_reps = timeit(lambda: reps_weights(credit, 1.0), args.repeat, sync)
+    t_bounded = timeit(bounded, args.repeat, sync)
     t_loop = timeit(loop, max(2, args.repeat // 3), sync)
 
     # the arithmetic limit: this machine's matmul throughput, same dtype and threads
@@ -116,6 +125,8 @@ def main() -> None:
     print(f"pepper-adaptive step   {t_adaptive * 1e3:8.2f} ms   ({t_adaptive / t_batch:.1f}x the top-k step; "
           f"{em_flops(k=H) / peak * 1e3:.2f} ms limit for its {H} rollouts); of it the {B} x {T} "
           f"REPS temperatures {t_reps * 1e3:.2f} ms")
+    print(f"bounded adaptive step  {t_bounded * 1e3:8.2f} ms   ({t_bounded / t_adaptive:.2f}x the pepper-adaptive step, "
+          f"every learner's KL bound binding)")
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from tensordict import TensorDict
 
 from torch_pepper.features import GaussianTimeFeatures
 from torch_pepper.functional import (
+    pi2_averaged_probabilities,
     pi2_costs,
     pi2_covariance,
     pi2_probabilities,
@@ -27,7 +28,7 @@ F64 = torch.float64
 
 # -- a plain loop over learners, rollouts and steps: the papers' formulas one number at a time
 
-def loop_update(eps, phi, r, mask, credit, h=10.0, floor=1e-9):
+def loop_update(eps, phi, r, mask, credit, h=10.0, floor=1e-9, covariance="first"):
     """``(dM, Sigma, P)`` of one PI^2-CMA update written out term by term."""
     B, H, T, p = phi.shape
     d = eps.shape[-2]
@@ -39,6 +40,8 @@ def loop_update(eps, phi, r, mask, credit, h=10.0, floor=1e-9):
                     continue
                 if credit == "episode":  # cost-to-go over the valid steps
                     S[b, k, t] = -sum(r[b, k, s] for s in range(t, T) if mask[b, k, s])
+                elif credit == "step":  # the step's own cost
+                    S[b, k, t] = -r[b, k, t]
                 else:  # -sum_s cos(phi_s, phi_t) r_s
                     c = 0.0
                     for s in range(T):
@@ -68,16 +71,22 @@ def loop_update(eps, phi, r, mask, credit, h=10.0, floor=1e-9):
                     Mtk = torch.outer(phi[b, k, t], phi[b, k, t]) / n2  # R = I
                     dt += P[b, k, t] * eps[b, k] @ Mtk
             steps.append(dt)
+        step_weight = [0.0] * T  # the time weights summed over the columns
         for j in range(p):
             w = []
             for t in range(T):
                 ks = [k for k in range(H) if mask[b, k, t]]
                 act = sum(phi[b, k, t, j].abs() for k in ks) / len(ks) if ks else 0.0
                 w.append((T - t) * act if credit == "episode" else act)
+                step_weight[t] += w[t]
             if sum(w) > 0:
                 dM[b, :, j] = sum(w[t] * steps[t][:, j] for t in range(T)) / sum(w)
+        if covariance == "first":
+            Pk = [P[b, k, 0] for k in range(H)]
+        else:  # the paper's temporal average of the per-step covariances
+            Pk = [sum(step_weight[t] * P[b, k, t] for t in range(T)) / sum(step_weight) for k in range(H)]
         for i in range(d):
-            Sigma[b, i] = sum(P[b, k, 0] * torch.outer(eps[b, k, i], eps[b, k, i]) for k in range(H))
+            Sigma[b, i] = sum(Pk[k] * torch.outer(eps[b, k, i], eps[b, k, i]) for k in range(H))
             Sigma[b, i] += floor * torch.eye(p, dtype=F64)
     return dM, Sigma, P
 
@@ -94,19 +103,22 @@ def random_case(seed=0, B=2, H=5, T=6, d=2, p=3):
     return eps, phi, r, done
 
 
-def functional_update(eps, phi, r, mask, credit, floor=1e-9):
+def functional_update(eps, phi, r, mask, credit, floor=1e-9, covariance="first"):
     phi = torch.where(mask.unsqueeze(-1), phi, torch.zeros_like(phi))
     P = pi2_probabilities(pi2_costs(r, phi, mask, credit), mask, 10.0)
-    dM = pi2_time_average(pi2_step_updates(eps, phi, P), pi2_time_weights(phi, mask, credit))
-    return dM, pi2_covariance(eps, P[..., 0], floor), P
+    w = pi2_time_weights(phi, mask, credit)
+    dM = pi2_time_average(pi2_step_updates(eps, phi, P), w)
+    Pk = P[..., 0] if covariance == "first" else pi2_averaged_probabilities(P, w)
+    return dM, pi2_covariance(eps, Pk, floor), P
 
 
-@pytest.mark.parametrize("credit", ["episode", "features"])
-def test_functions_equal_a_plain_loop(credit):
+@pytest.mark.parametrize("covariance", ["first", "average"])
+@pytest.mark.parametrize("credit", ["episode", "features", "step"])
+def test_functions_equal_a_plain_loop(credit, covariance):
     eps, phi, r, done = random_case()
     mask = valid_mask(done)
-    dM, Sigma, P = functional_update(eps, phi, r, mask, credit)
-    dM_ref, Sigma_ref, P_ref = loop_update(eps, phi, r, mask, credit)
+    dM, Sigma, P = functional_update(eps, phi, r, mask, credit, covariance=covariance)
+    dM_ref, Sigma_ref, P_ref = loop_update(eps, phi, r, mask, credit, covariance=covariance)
     assert torch.allclose(P, P_ref, atol=1e-12)
     assert torch.allclose(dM, dM_ref, atol=1e-12)
     assert torch.allclose(Sigma, Sigma_ref, atol=1e-12)
@@ -117,15 +129,16 @@ def test_functions_equal_a_plain_loop(credit):
     assert torch.allclose(P.sum(-2), reached)  # 1 at every step some rollout reached
 
 
-@pytest.mark.parametrize("credit", ["episode", "features"])
-def test_search_tell_is_the_loop_update(credit):
+@pytest.mark.parametrize("covariance", ["first", "average"])
+@pytest.mark.parametrize("credit", ["episode", "features", "step"])
+def test_search_tell_is_the_loop_update(credit, covariance):
     eps, phi, r, done = random_case(seed=1)
     B, H, T, p = phi.shape
     d = eps.shape[-2]
     g = torch.Generator().manual_seed(5)
     mean0 = torch.randn(B, d, p, generator=g, dtype=F64)
-    search = PI2Search(mean0, init_variance=0.3, rollouts=H, credit=credit, variance_floor=1e-9,
-                       generator=torch.Generator().manual_seed(2))
+    search = PI2Search(mean0, init_variance=0.3, rollouts=H, credit=credit, covariance=covariance,
+                       variance_floor=1e-9, generator=torch.Generator().manual_seed(2))
     theta = search.ask()
     eps = search._eps  # the exploration it drew, theta - mean0 up to rounding
     assert torch.allclose(theta - mean0.unsqueeze(-3), eps, atol=1e-12)
@@ -134,7 +147,7 @@ def test_search_tell_is_the_loop_update(credit):
     td = TensorDict({"features": phi_nan, ("next", "reward"): r_nan[..., None], ("next", "done"): done[..., None]},
                     batch_size=[B, H, T])
     search.tell(td)
-    dM, Sigma, _ = loop_update(eps, phi, r, valid_mask(done), credit)
+    dM, Sigma, _ = loop_update(eps, phi, r, valid_mask(done), credit, covariance=covariance)
     assert torch.allclose(search.mean, mean0 + dM, atol=1e-12)
     assert torch.allclose(search.cov, Sigma, atol=1e-12)
 
@@ -234,7 +247,8 @@ def test_registry_entry_and_settings():
     assert ALGORITHMS["pi2"].credit
     s = make_search("pi2", action_dim=3, feature_dim=2, batch_shape=(2, 5), rollouts=4, elites=2, init_variance=0.7,
                     credit="features")
-    assert isinstance(s, PI2Search) and s.credit == "features"
+    assert isinstance(s, PI2Search) and s.credit == "step"  # the per-step cost on such tasks
+    assert s.covariance == "average" and ALGORITHMS["pi2"].credit_for("features") == "step"
     theta = s.ask()
     assert theta.shape == (2, 5, 4, 3, 2) and theta.dtype == torch.float32
     assert torch.equal(s.cov, 0.7 * torch.eye(2).expand(2, 5, 3, 2, 2))

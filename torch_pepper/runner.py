@@ -261,7 +261,7 @@ def run_algorithm(
     if latent:
         entry["latent_dim"] = latent
     if REGISTRY[algo].credit:
-        entry["credit"] = task.credit  # its credit is the task's, not in the config
+        entry["credit"] = REGISTRY[algo].credit_for(task.credit)  # from the task, not in the config
     if trials is not None:
         entry["per_trial"] = per_trial
     return entry

@@ -11,7 +11,10 @@ equation group, every public function re-exported here:
 - :mod:`.pepper`: the mean (3.16), the E-step (3.12, 3.13), W (3.20), D (3.31) / sigma^2
   (3.23), and the log-likelihoods they are stationary points of;
 - :mod:`.power`: PoWER's covariance updates (2.17) and power-joint's;
-- :mod:`.latent`: the automatic latent dimension's column operations.
+- :mod:`.latent`: the automatic latent dimension's column operations;
+- :mod:`.trust_region`: the KL and entropy of PePPER's search distribution and the step
+  control that bounds them (beyond the thesis);
+- :mod:`.pi2`, :mod:`.pibb`, :mod:`.ars`: the peers' updates.
 
 Shapes: ``d`` action dims, ``p`` features, ``n`` latent dims, ``H`` rollouts, ``T`` steps,
 ``N`` samples (the selected rollouts' unmasked steps flattened, ``N = k T``).
@@ -25,7 +28,7 @@ carry ``Q = 0``: every sum below is weighted by ``Q``, so they drop out exactly.
 tensor([[6., 5., 3.]])
 """
 
-from . import ars, latent, pepper, pi2, pibb, power, reps, rewards
+from . import ars, latent, pepper, pi2, pibb, power, reps, rewards, trust_region
 from .ars import ars_update
 from .latent import grow_latent_column, latent_column_variances, principal_axes, prune_latent_column
 from .pepper import (
@@ -44,6 +47,7 @@ from .pepper import (
     pepper_w_update,
 )
 from .pi2 import (
+    pi2_averaged_probabilities,
     pi2_costs,
     pi2_covariance,
     pi2_probabilities,
@@ -60,6 +64,16 @@ from .power import (
     power_joint_update,
 )
 from .reps import reps_kl, reps_temperature, reps_weights
+from .trust_region import (
+    EMMoments,
+    em_moments,
+    entropy_projection,
+    lowrank_logdet,
+    pepper_entropy,
+    pepper_kl,
+    regularised_update,
+    trust_region_share,
+)
 from .rewards import (
     check_rewards,
     effective_sample_size,
@@ -74,4 +88,4 @@ from .rewards import (
 
 #: every submodule's public functions (each module's own ``__all__`` is the one list)
 __all__ = [*rewards.__all__, *reps.__all__, *pepper.__all__, *power.__all__, *latent.__all__, *pibb.__all__,
-           *ars.__all__, *pi2.__all__]
+           *ars.__all__, *pi2.__all__, *trust_region.__all__]

@@ -1,6 +1,6 @@
 """PI^2 with covariance matrix adaptation (PI^2-CMA): per-step probabilities of the rollouts,
 their exploration projected on each step's features, averaged over time, and the
-exploration's covariance from the first step's probabilities.
+exploration's covariance from the probabilities averaged over time the same way.
 
 Papers: Theodorou, Buchli & Schaal 2010, "A Generalized Path Integral Control Approach to
 Reinforcement Learning", JMLR 11, Table 2 (PI^2); Stulp & Sigaud 2012, "Path Integral Policy
@@ -28,10 +28,11 @@ __all__ = [
     "pi2_step_updates",
     "pi2_time_weights",
     "pi2_time_average",
+    "pi2_averaged_probabilities",
     "pi2_covariance",
 ]
 
-_CREDITS = ("episode", "features")
+_CREDITS = ("episode", "features", "step")
 
 
 def _check_credit(credit: str) -> None:
@@ -47,7 +48,9 @@ def pi2_costs(r: Tensor, phi: Tensor, mask: Tensor, credit: str = "episode") -> 
     the whole cost). ``credit="features"`` (tasks whose step reward depends on that step's
     action alone, such as the kinematic arm): ``S_t = -C_t`` with the feature credit
     ``C_t = sum_s cos(phi_s, phi_t) r_s`` of :func:`~torch_pepper.functional.feature_credit`,
-    the credit ``pepper-adaptive`` uses (beyond the papers).
+    the credit ``pepper-adaptive`` uses (beyond the papers). ``credit="step"`` (the same kind
+    of task): ``S_t = -r_t``, each step's own cost, the immediate cost of the papers' per-step
+    formulation with no cost-to-go.
 
     Args:
         r: ``(*B, H, T)`` rewards; phi: ``(*B, H, T, p)`` features; mask: ``(*B, H, T)`` bool,
@@ -62,7 +65,7 @@ def pi2_costs(r: Tensor, phi: Tensor, mask: Tensor, credit: str = "episode") -> 
     _check_credit(credit)
     if credit == "episode":
         return -reward_to_go(r, mask)
-    S = -feature_credit(r, phi, mask)
+    S = -feature_credit(r, phi, mask) if credit == "features" else -r
     return torch.where(mask, S, torch.zeros_like(S))
 
 
@@ -126,8 +129,9 @@ def pi2_time_weights(phi: Tensor, mask: Tensor, credit: str = "episode") -> Tens
 
     ``credit="episode"``: ``w_{t,j} = (T - t) a_{t,j}`` (``t = 0..T-1``), the paper's weights
     (Theodorou et al. 2010, Table 2: ``(N - i) psi_j(t_i)``): early steps, whose cost-to-go
-    covers more of the episode, count more. ``credit="features"``: ``w_{t,j} = a_{t,j}``, no
-    ``(T - t)`` factor, since there every step's probability rests on that step's own credit.
+    covers more of the episode, count more. ``credit="features"`` or ``"step"``:
+    ``w_{t,j} = a_{t,j}``, no ``(T - t)`` factor, since there every step's probability rests
+    on that step's own credit.
     The activation ``a_{t,j}`` is ``|phi_{t,j}|`` averaged over the rollouts valid at ``t``
     (observation features can be negative and differ between rollouts; for time features it
     is the paper's basis function ``psi_j(t)``); 0 where no rollout reached ``t``.
@@ -145,7 +149,7 @@ def pi2_time_weights(phi: Tensor, mask: Tensor, credit: str = "episode") -> Tens
     m = mask.to(phi.dtype).unsqueeze(-1)  # (*B, H, T, 1)
     count = m.sum(-3)  # (*B, T, 1)
     act = (phi.abs() * m).sum(-3) / count.clamp_min(1)  # (*B, T, p)
-    if credit == "features":
+    if credit != "episode":
         return act
     T = phi.shape[-2]
     steps_left = torch.arange(T, 0, -1, dtype=phi.dtype, device=phi.device)  # T - t
@@ -172,11 +176,38 @@ def pi2_time_average(steps: Tensor, w: Tensor) -> Tensor:
     return torch.einsum("...tdp,...tp->...dp", steps, wn)
 
 
+def pi2_averaged_probabilities(P: Tensor, w: Tensor) -> Tensor:
+    """Each rollout's probability averaged over the steps, ``Pbar_k = sum_t v_t P_{t,k} /
+    sum_t v_t`` with ``v_t = sum_j w_{t,j}`` (Stulp & Sigaud 2012, Sec. 3: the per-step
+    covariances are averaged over time with the mean update's temporal weights, and the
+    per-step covariance is linear in ``P_t``, so averaging ``P`` first is the same). With
+    normalised time features ``v_t`` is ``T - t`` under ``credit="episode"`` and 1 under
+    the per-step credits.
+
+    Args:
+        P: ``(*B, H, T)`` from :func:`pi2_probabilities`; w: ``(*B, T, p)`` from
+            :func:`pi2_time_weights`.
+
+    Returns:
+        ``(*B, H)``, summing to 1 (a learner whose steps all have zero weight: uniform over
+        the first step, ``P_{1,k}``).
+
+    >>> P = torch.tensor([[1.0, 0.0], [0.0, 1.0]])  # rollout 0 best at step 0, rollout 1 at step 1
+    >>> pi2_averaged_probabilities(P, torch.tensor([[3.0], [1.0]]))
+    tensor([0.7500, 0.2500])
+    """
+    v = w.sum(-1)  # (*B, T)
+    total = v.sum(-1, keepdim=True)
+    avg = (P * v.unsqueeze(-2)).sum(-1) / torch.where(total > 0, total, torch.ones_like(total))
+    return torch.where(total > 0, avg, P[..., 0])
+
+
 def pi2_covariance(eps: Tensor, P1: Tensor, floor: float) -> Tensor:
-    """PI^2-CMA's covariances ``Sigma_i = sum_k P_{1,k} e_{k,i} e_{k,i}^T + f I`` (Stulp &
+    """PI^2-CMA's covariances ``Sigma_i = sum_k P_k e_{k,i} e_{k,i}^T + f I`` (Stulp &
     Sigaud 2012, Sec. 3, "covariance matrix adaptation"), ``e_{k,i}`` row ``i`` of ``E_k``,
-    the deviation from the mean the rollouts were drawn from, and ``P_1`` the first step's
-    probabilities. Symmetrised, then floored by
+    the deviation from the mean the rollouts were drawn from, and ``P_k`` the rollouts'
+    probabilities (the paper's: averaged over the steps, :func:`pi2_averaged_probabilities`;
+    or the first step's). Symmetrised, then floored by
     :func:`~torch_pepper.functional.floor_covariance` (``f = floor``, raised only where the
     dtype loses it): every eigenvalue is at least ``floor``.
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
@@ -32,6 +34,19 @@ class PePPERLoss(_EMLoss):
     :attr:`~torch_pepper.PePPERPolicy.latent_adapter` prunes or grows a column after each
     update (``generator`` draws a regrown column's signs).
 
+    Step control (beyond the thesis; :mod:`torch_pepper.functional.trust_region`). With
+    ``entropy_loss=gamma`` the new exploration ``W W^T + D`` loses at most ``gamma`` nats of
+    entropy per parameter (it is scaled up where it would lose more). With ``kl_bound=epsilon``
+    the new search distribution over ``Theta`` stays within ``KL(new || old) <= epsilon`` of
+    the old one (in nats per sample: the mean over the batch's steps of the KL between the
+    action distributions, or per column of ``Theta`` in parameter space; see
+    :func:`~torch_pepper.functional.pepper_kl`): where the update (after the entropy bound) goes further, it is replaced by
+    the EM update regularised towards the old distribution with the least weight that meets
+    the bound; mean and exploration are governed together. Learners within both bounds keep
+    the plain update bit for bit; ``None`` (the default) switches a bound off. ``loss_em`` is
+    the plain update's objective (its gradient vanishes at a bounded result only where the
+    bounds were slack).
+
     ``forward(td)``: ``loss_em`` = minus [the weighted marginal log-likelihood
     ``sum Q log N(a; M phi, |phi|^2 (W W^T + D))`` in M, plus the expected complete-data bound
     in W and D with the E-step statistics held fixed] (per learner, summed over learners).
@@ -61,10 +76,17 @@ class PePPERLoss(_EMLoss):
         *,
         estep: str = "new-mean",
         exploration_centre: float = 0.0,
+        kl_bound: float | None = None,
+        entropy_loss: float | None = None,
         generator: torch.Generator | None = None,
         **kwargs,
     ) -> None:
         super().__init__(policy, **kwargs)
+        for name, bound in (("kl_bound", kl_bound), ("entropy_loss", entropy_loss)):
+            if bound is not None and (isinstance(bound, bool) or not (bound > 0 and math.isfinite(bound))):
+                raise ValueError(f"{name} must be a positive number (or None: no bound), got {bound!r}")
+        self.kl_bound = None if kl_bound is None else float(kl_bound)
+        self.entropy_loss = None if entropy_loss is None else float(entropy_loss)
         if estep not in ("new-mean", "old-mean"):
             raise ValueError(f"estep must be 'new-mean' or 'old-mean', got {estep!r}")
         if not 0.0 <= exploration_centre <= 1.0:
@@ -98,6 +120,7 @@ class PePPERLoss(_EMLoss):
         D = F.pepper_noise_update(
             S_rr, S_rz, S_zz, Q, W, isotropic=pol.isotropic, floor=self.variance_floor
         )  # (3.31) / (3.23)
+        M, W, D = self._bounded(batch, (M, W, D), (M_old, W_old, D_old))
         self._check_update(M=M, W=W, D=D)
         self._remember(batch, (M_e, W_old, D_old, centre))
         pol.M.copy_(M)
@@ -109,6 +132,27 @@ class PePPERLoss(_EMLoss):
             pol.W.copy_(W)
             pol.D.copy_(D)
         return TensorDict(diagnostics, batch_size=pol.batch_shape)
+
+    def _bounded(self, batch, new: tuple[Tensor, Tensor, Tensor], old: tuple[Tensor, Tensor, Tensor]
+                 ) -> tuple[Tensor, Tensor, Tensor]:
+        """The step control: ``new`` within :attr:`entropy_loss` and :attr:`kl_bound` of ``old``."""
+        (M, W, D), (M_old, W_old, D_old) = new, old
+        p = M.shape[-1]
+        W, D = F.entropy_projection(W, D, W_old, D_old, p, self.entropy_loss)
+        if self.kl_bound is None:
+            return M, W, D
+        m = F.em_moments(batch.a, batch.phi, batch.Q)
+        within = F.pepper_kl(M, W, D, M_old, W_old, D_old, m.G) <= self.kl_bound  # (*B,)
+        if bool(within.all()):
+            return M, W, D
+        update = dict(centre=self.exploration_centre, estep_at_old_mean=self._estep_at_old_mean,
+                      isotropic=self.policy.isotropic, floor=self.variance_floor)
+        alpha = F.trust_region_share(m, M, M_old, W_old, D_old, epsilon=self.kl_bound, gamma=self.entropy_loss,
+                                     **update)
+        Mr, Wr, Dr = F.regularised_update(m, alpha, M, M_old, W_old, D_old, **update)
+        Wr, Dr = F.entropy_projection(Wr, Dr, W_old, D_old, p, self.entropy_loss)
+        keep = within[..., None, None]
+        return torch.where(keep, M, Mr), torch.where(keep, W, Wr), torch.where(within[..., None], D, Dr)
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         pol, batch = self.policy, self.prepare(td)

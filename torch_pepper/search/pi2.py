@@ -11,6 +11,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from ..functional import (
+    pi2_averaged_probabilities,
     pi2_costs,
     pi2_covariance,
     pi2_probabilities,
@@ -47,20 +48,28 @@ class PI2Search(Search):
 
     Args:
         mean0: ``(*B, d, p)``. init_variance: ``s0``, every ``Sigma_i = s0 I`` at the start.
-        rollouts: ``H``. credit: ``"episode"`` (cost-to-go, the papers') or ``"features"``
-            (tasks whose step reward depends on that step's action alone), see
+        rollouts: ``H``. credit: ``"episode"`` (cost-to-go, the papers'), or for tasks whose
+            step reward depends on that step's action alone ``"step"`` (each step's own cost)
+            or ``"features"`` (the feature credit), see
             :func:`~torch_pepper.functional.pi2_costs`.
+        covariance: the probabilities the covariance is estimated with: ``"average"`` (the
+            paper's temporal average, :func:`~torch_pepper.functional.pi2_averaged_probabilities`)
+            or ``"first"`` (the first step's).
         eliteness: ``h``, the paper's 10. variance_floor: lower bound of every eigenvalue
             of the covariances. generator: draws the exploration.
     """
 
     def __init__(self, mean0: Tensor, *, init_variance: float, rollouts: int, credit: str = "episode",
-                 eliteness: float = 10.0, variance_floor: float = 1e-6, generator: torch.Generator) -> None:
+                 covariance: str = "average", eliteness: float = 10.0, variance_floor: float = 1e-6,
+                 generator: torch.Generator) -> None:
         check_initial_variance("PI^2", init_variance)
         if not (math.isfinite(eliteness) and eliteness > 0):
             raise ValueError(f"the eliteness h must be a positive number, got {eliteness!r}")
-        if credit not in ("episode", "features"):
-            raise ValueError(f"credit must be 'episode' or 'features', got {credit!r}")
+        if credit not in ("episode", "features", "step"):
+            raise ValueError(f"credit must be 'episode', 'features' or 'step', got {credit!r}")
+        if covariance not in ("average", "first"):
+            raise ValueError(f"covariance must be 'average' or 'first', got {covariance!r}")
+        self.covariance = covariance
         self._mean = mean0.clone()
         p = mean0.shape[-1]
         eye = torch.eye(p, dtype=mean0.dtype, device=mean0.device)
@@ -112,9 +121,11 @@ class PI2Search(Search):
         S = pi2_costs(r, phi, mask, self.credit)  # (*B, H, T)
         P = pi2_probabilities(S, mask, self.eliteness)  # (*B, H, T)
         steps = pi2_step_updates(self._eps, phi, P)  # (*B, T, d, p)
-        self._mean = self._mean + pi2_time_average(steps, pi2_time_weights(phi, mask, self.credit))
+        w = pi2_time_weights(phi, mask, self.credit)  # (*B, T, p)
+        self._mean = self._mean + pi2_time_average(steps, w)
         # the first step's probabilities: every rollout is valid there (valid_mask)
-        self.cov = pi2_covariance(self._eps, P[..., 0], self.floor)
+        Pk = pi2_averaged_probabilities(P, w) if self.covariance == "average" else P[..., 0]
+        self.cov = pi2_covariance(self._eps, Pk, self.floor)
         self._L = _factor(self.cov)
         self._eps = None
 

@@ -6,7 +6,7 @@ line reads without importing torch)."""
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from types import MappingProxyType
 
@@ -22,7 +22,7 @@ from .em import EMSearch, PePPERSearch
 from .pi2 import PI2Search
 from .pibb import PIBBSearch
 
-__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ALGORITHMS", "COMPARISON", "Algorithm", "make_search"]
+__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ALGORITHMS", "PI2_CREDITS", "COMPARISON", "Algorithm", "make_search"]
 
 #: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): the run's
 #: PePPER (its ``latent_dim``, diagonal noise) with REPS weighting of all rollouts under this
@@ -40,8 +40,9 @@ class Algorithm:
         name: its name on the command line and in ``results.json``.
         build: ``SearchSettings -> Search``.
         credit: True if its update credits the steps of a rollout as the task declares
-            (``Task.credit``); its ``results.json`` entry then records that credit, which is
-            not part of the run's configuration.
+            (``Task.credit``); its ``results.json`` entry then records the credit it used
+            (:meth:`credit_for`), which is not part of the run's configuration.
+        credits: the credit it uses for each credit a task declares, where they differ.
         batched: False if it loops over its learners in Python (a library's strategy per
             learner): slower per trial, so a parallel run starts it first.
     """
@@ -50,6 +51,11 @@ class Algorithm:
     build: Callable[[SearchSettings], Search]
     credit: bool = False
     batched: bool = True
+    credits: Mapping[str, str] = field(default_factory=dict)
+
+    def credit_for(self, task_credit: str) -> str:
+        """The credit this algorithm's update uses on a task that declares ``task_credit``."""
+        return self.credits.get(task_credit, task_credit)
 
 
 def _policy_kwargs(s: SearchSettings) -> dict:
@@ -127,11 +133,19 @@ def _ars(s: SearchSettings) -> Search:
                      generator=_generator(s))
 
 
+#: PI^2's credit for each task credit: on a task whose step reward depends on that step's
+#: action alone (``"features"``), each step's own cost (``"step"``), the stronger of the two
+#: on the arm at every initial variance (docs/design.md section 7).
+PI2_CREDITS = MappingProxyType({"features": "step"})
+
+
 def _pi2(s: SearchSettings) -> Search:
-    """PI^2-CMA with its paper's eliteness h = 10 over all rollouts, credited as the task says
-    (:attr:`SearchSettings.credit`); ignores ``elites`` and ``temperature``."""
-    return PI2Search(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, credit=s.credit,
-                     variance_floor=s.variance_floor, generator=_generator(s))
+    """PI^2-CMA with its paper's eliteness h = 10 over all rollouts and its temporally averaged
+    covariance, credited for the task's credit as :data:`PI2_CREDITS` says; ignores ``elites``
+    and ``temperature``."""
+    return PI2Search(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts,
+                     credit=PI2_CREDITS.get(s.credit, s.credit), variance_floor=s.variance_floor,
+                     generator=_generator(s))
 
 
 def _evotorch(s: SearchSettings, *, algo: str) -> Search:
@@ -162,7 +176,7 @@ ALGORITHMS: Mapping[str, Algorithm] = MappingProxyType({a.name: a for a in (
     Algorithm("sep-cmaes", partial(_cmaes, diagonal=True), batched=False),
     Algorithm("pibb", _pibb),
     Algorithm("ars", _ars),
-    Algorithm("pi2", _pi2, credit=True),
+    Algorithm("pi2", _pi2, credit=True, credits=PI2_CREDITS),
     Algorithm("snes", partial(_evotorch, algo="snes")),
     Algorithm("pgpe", partial(_evotorch, algo="pgpe")),
 )})
