@@ -88,6 +88,24 @@ def test_killed_command_resumes_to_the_uninterrupted_result(tmp_path, workers):
     assert strip_seconds(cut) == strip_seconds(full)
 
 
+def test_gym_run_with_observation_features_resumes_to_the_uninterrupted_result(tmp_path):
+    """The features read each pass's first observation: every pass starts from a reset of every
+    copy of the vector env, whatever the pass before left in it (the resumed run never played it)."""
+    pytest.importorskip("mujoco")
+    from test_faults import killed_while_publishing
+    from torch_pepper import train
+    from torch_pepper.envs import GymFactory
+
+    def run(out, resume=False):
+        return train(GymFactory("InvertedPendulum-v5"), "pepper-adaptive", "observation", iterations=4, rollouts=4,
+                     elites=2, trials=2, out=out, progress=False, checkpoint_every=0.0, resume=resume)
+
+    full = run(tmp_path / "full")
+    killed_while_publishing("checkpoint.pt", 3, lambda: run(tmp_path / "cut"))  # iterations 0, 1, then dies
+    assert load_checkpoint(tmp_path / "cut")["current"]["iteration"] == 1
+    assert strip_seconds(run(tmp_path / "cut", resume=True)) == strip_seconds(full)
+
+
 def test_cmaes_resume_is_exact_at_the_arms_size(tmp_path):
     """26 joints x 19 features = 494 dims: from 300 dims on pycma's step-size rule (TPA) draws
     from numpy's global generator in every tell, beside the sampler's draws."""

@@ -34,6 +34,20 @@ def _action_bounds(env: EnvBase, dtype: torch.dtype) -> tuple[Tensor, Tensor] | 
     return None
 
 
+def _reset_every_row(env: EnvBase) -> TensorDict:
+    """A reset request for every row of ``env``: ``"_reset"``, True, of the done flags' shape.
+
+    A plain ``env.reset()`` of torchrl's wrapper of a Gymnasium vector env resets as the last
+    step's done flags say: after a pass that stopped with some rows done, it hands back that
+    step's observations (the pass before's) while Gymnasium has reset every copy, so the first
+    features of a pass would depend on the pass before, which no checkpoint holds. (Before its
+    first step the wrapper refuses the request: a fresh env takes a plain reset.)
+    """
+    done = env.full_done_spec["done"]
+    return TensorDict({"_reset": torch.ones(done.shape, dtype=torch.bool, device=done.device)},
+                      batch_size=env.batch_size, device=env.device)
+
+
 class EnvEpisodes:
     """Plays one parameter matrix per rollout on a TorchRL env, ``a_t = Theta phi_t``.
 
@@ -68,6 +82,7 @@ class EnvEpisodes:
         self.moments = None if obs is None else RunningMoments(obs.obs_dim, (self.groups,))
         self.bounds = _action_bounds(rollout_env, dtype)
         self.passes = 0
+        self.stepped: set[int] = set()  # ids of the envs stepped in this process (the two may be one)
 
     def restart(self) -> None:
         """Forget the statistics and the pass count: a new algorithm starts as the first did."""
@@ -120,7 +135,8 @@ class EnvEpisodes:
             pass
         self.passes += 1
         keys = ["features", ("next", "reward"), ("next", "done")] + (list(obs.in_keys) if obs is not None else [])
-        td = env.reset()
+        td = env.reset(_reset_every_row(env) if id(env) in self.stepped else None)
+        self.stepped.add(id(env))
         ended = torch.arange(n, device=theta.device) >= real  # padded rows never hold the pass up
         buffers, trailing = {}, {}  # key -> (n, T, m) and its per-step shape: each step copied in
         action_shape, action_dtype = env.action_spec.shape, env.action_spec.dtype
