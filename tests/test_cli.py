@@ -299,6 +299,18 @@ def test_a_failing_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):
     assert f"--resume {out}" in err
 
 
+def test_a_second_run_into_a_folder_in_use_is_one_line_and_exit_2(finished, capsys):
+    from test_faults import another_run_holds
+
+    with another_run_holds(finished) as pid:
+        before = snapshot(finished)
+        assert main(["bukin", *TINY, "--out", str(finished)]) == 2
+        assert f"in use by the run of process {pid}" in one_line(capsys)
+        assert main(["bukin", "--resume", str(finished), "--no-progress", "--logger", "none"]) == 2
+        assert f"in use by the run of process {pid}" in one_line(capsys)
+        assert snapshot(finished) == before
+
+
 # ---- loggers -------------------------------------------------------------------------------
 
 

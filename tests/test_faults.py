@@ -3,6 +3,8 @@ without clean-up, as it publishes a named file), then ``resume``; bad configurat
 failing run beside a finished one. A finished run's outputs are complete after any kill and
 resume, and nothing damages earlier results."""
 
+import contextlib
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -15,7 +17,7 @@ import torch
 from torch_pepper import storage
 from torch_pepper.runner import IterationHook, RunConfig, Task, run_task
 from torch_pepper.search import CMAESSearch, make_search
-from torch_pepper.storage import TEMP_MARK
+from torch_pepper.storage import LOCK_NAME, TEMP_MARK, FolderInUseError, locked_folder
 from torch_pepper.tasks import TASKS
 from torch_pepper.tasks import arm as arm_task
 from torch_pepper.tasks import bukin as bukin_task
@@ -50,6 +52,27 @@ def killed_while_publishing(name: str, n: int, fn) -> None:
     proc.start()
     proc.join()
     assert proc.exitcode == KILLED, f"the run ended before its {n}-th {name}: make it longer"
+
+
+def _hold(folder: Path, held, release) -> None:
+    with locked_folder(folder):
+        held.set()
+        release.wait()
+
+
+@contextlib.contextmanager
+def another_run_holds(folder: Path):
+    """A live process holds ``folder``'s lock while the block runs; yields its pid."""
+    ctx = multiprocessing.get_context("fork")
+    held, release = ctx.Event(), ctx.Event()
+    proc = ctx.Process(target=_hold, args=(folder, held, release))
+    proc.start()
+    try:
+        assert held.wait(30), "the other process did not take the lock"
+        yield proc.pid
+    finally:
+        release.set()
+        proc.join()
 
 
 def temporaries(folder: Path) -> list[str]:
@@ -225,3 +248,59 @@ def test_a_setting_changed_after_the_config_was_made_is_checked_when_the_run_sta
     with pytest.raises(ValueError, match="RunConfig.trials"):
         run_task(arm_task.make_task(num_joints=5), cfg, tmp_path / "a", progress=False)
     assert not (tmp_path / "a").exists()
+
+
+def test_a_second_run_into_a_folder_in_use_is_refused_and_leaves_it_alone(tmp_path):
+    run_task(arm_task.make_task(num_joints=5), small_config(), tmp_path, progress=False)
+    with another_run_holds(tmp_path) as pid:
+        before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+        for resume in (False, True):
+            with pytest.raises(FolderInUseError, match=f"in use by the run of process {pid}") as caught:
+                run_task(arm_task.make_task(num_joints=5), small_config(), tmp_path, progress=False, resume=resume)
+            assert isinstance(caught.value, RuntimeError) and "\n" not in str(caught.value)
+        assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    assert not (tmp_path / LOCK_NAME).exists()  # the other process removed its lock at its end
+
+
+def test_the_lock_of_a_killed_run_is_taken_over_with_a_warning(tmp_path):
+    def run():
+        run_task(arm_task.make_task(num_joints=5), small_config(), tmp_path, progress=False)
+
+    killed_while_publishing("checkpoint.pt", 2, run)
+    dead = int((tmp_path / LOCK_NAME).read_text())
+    with pytest.warns(RuntimeWarning, match=f"left by process {dead}, which is no longer running") as caught:
+        run_task(arm_task.make_task(num_joints=5), small_config(), tmp_path, progress=False, resume=True)
+    assert len([w for w in caught if "no longer running" in str(w.message)]) == 1
+    assert not (tmp_path / LOCK_NAME).exists()
+
+
+class NaNRewards:
+    """The task's env, whose rewards turn NaN after ``after`` calls (a simulator gone wrong)."""
+
+    def __init__(self, env, after: int):
+        self.env, self.after, self.calls = env, after, 0
+
+    def episode(self, theta):
+        td = self.env.episode(theta)
+        self.calls += 1
+        if self.calls > self.after:
+            td.set(("next", "reward"), torch.full_like(td.get(("next", "reward")), math.nan))
+        return td
+
+
+def strict_json(path: Path):
+    def refuse(constant):
+        raise ValueError(f"{constant} is not JSON")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def test_a_run_failing_on_nan_rewards_writes_strict_json_with_null(tmp_path):
+    task = arm_task.make_task(num_joints=5)
+    task = dataclasses.replace(task, env=NaNRewards(task.env, after=2))  # the evaluation and rollouts of 0, 1
+    with pytest.raises(ValueError, match="NaN"):  # the update refuses the NaN rewards
+        run_task(task, small_config(algos=["pepper"]), tmp_path, progress=False)
+    record = strict_json(tmp_path / "results.json")
+    entry = record["algorithms"]["pepper"]
+    assert "error" in record and entry["partial"] is True
+    assert entry["return_mean"][0] > 0 and entry["return_mean"][1] is None and entry["final"]["return"] == [None, None]

@@ -16,6 +16,34 @@ TINY = ["--iterations", "2", "--rollouts", "4", "--trials", "2", "--max-steps", 
         "--logger", "none"]
 
 
+class ScalarActionEnv(gym.Env):
+    """A point drifting by its one action, a Box of shape ``()``: reward ``-|x|_1``."""
+
+    def __init__(self):
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(), dtype="float32")
+        self.observation_space = gym.spaces.Box(-10.0, 10.0, shape=(2,), dtype="float32")
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = self.np_random.uniform(-1.0, 1.0, 2).astype("float32")
+        return self.x, {}
+
+    def step(self, action):
+        self.x = (self.x + 0.1 * float(action)).astype("float32")
+        return self.x, -float(abs(self.x).sum()), False, False, {}
+
+
+@pytest.fixture(scope="module")
+def scalar_env():
+    """The id of :class:`ScalarActionEnv` with a time limit of 10 steps, and of one without."""
+    ids = {"limited": "TorchPepperTest/ScalarAction-v0", "unlimited": "TorchPepperTest/ScalarActionNoLimit-v0"}
+    gym.register(ids["limited"], entry_point=ScalarActionEnv, max_episode_steps=10)
+    gym.register(ids["unlimited"], entry_point=ScalarActionEnv)
+    yield ids
+    for env_id in ids.values():
+        gym.registry.pop(env_id)
+
+
 def test_gym_command_writes_results_curves_and_policies(tmp_path, capsys):
     out = tmp_path / "pendulum"
     assert main(["gym", "Pendulum-v1", "--features", "time+observation", "--algos", "pepper,cmaes",
@@ -66,3 +94,12 @@ def test_mujoco_env_features_leave_out_the_info_entries_and_frames_render(tmp_pa
     path = draw_frames("InvertedPendulum-v5", policy, {"final": {"return": [0.0]}}, tmp_path / "frames.png",
                        title="zero policy", frames=4)
     assert path.stat().st_size > 0
+
+
+def test_a_zero_dimensional_action_is_one_action_dim(tmp_path, scalar_env):
+    out = tmp_path / "scalar"
+    assert main(["gym", scalar_env["limited"], "--algos", "pepper", "--iterations", "2", "--rollouts", "4",
+                 "--trials", "2", "--no-progress", "--logger", "none", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert len(res["algorithms"]["pepper"]["return_mean"]) == 3 and res["config"]["latent_dim"] == 1
+    assert torch.load(out / "policies.pt")["pepper"]["mean"].shape == (2, 1, 3)  # d = 1; the 2 states and 1

@@ -277,6 +277,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from .loggers import make_logger
     from .runner import RunConfig
+    from .storage import FolderInUseError, locked_folder
 
     torch.set_num_threads(args.threads)
     threadpool_limits(args.threads)  # numpy's BLAS too (pycma's eigendecompositions)
@@ -289,9 +290,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     options = {o.name: getattr(args, o.name) for o in spec.options if not o.in_config}
     try:
-        run = spec.load()
-        logger = make_logger(args.logger, out, spec.name)
-        run(cfg, out, progress=not args.no_progress, resume=resume, logger=logger, **options)
+        with locked_folder(out):  # the figures too: the run's last files
+            run = spec.load()
+            logger = make_logger(args.logger, out, spec.name)
+            run(cfg, out, progress=not args.no_progress, resume=resume, logger=logger, **options)
+    except FolderInUseError as exc:
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted{_what_is_left(spec, out, started)}", file=sys.stderr)
         return 130

@@ -25,6 +25,7 @@ from .storage import (
     atomic_write_json,
     holds_finished_run,
     load_checkpoint,
+    locked_folder,
     remove_temporaries,
     save_broken_run,
 )
@@ -322,87 +323,88 @@ def run_task(
     out = Path(out)
     run_config = _config_dict(cfg)
     state = load_checkpoint(out) if resume else None
-    if state is not None:
-        if state.get("task") != task.name:
-            raise ValueError(
-                f"the checkpoint in {out} is of the {state.get('task')!r} task, not {task.name!r}: "
-                f"resume it as its own task (nothing was written)"
-            )
-        if state["config"] != run_config:
-            raise ValueError(
-                f"the checkpoint in {out} was made with another configuration:\n{state['config']}\n"
-                f"vs now\n{run_config}\nresume with the same settings, or start a new run in another folder"
-            )
-        remove_temporaries(out)
-        if hook is not None and state.get("hook") is not None:
-            hook.load_state_dict(state["hook"])
-    config = dict(run_config)  # results.json's: the task's extras next to the shared settings
-    config.update(config.pop("extra"))
-    results: dict[str, Any] = state["results"] if state is not None else {
-        "task": task.name, "config": config, "algorithms": {}
-    }
-    # a new run keeps an earlier finished run's record until it has results of its own
-    keep_earlier = [not resume and holds_finished_run(out / "results.json")]
-    latest: list[dict | None] = [None]
+    with locked_folder(out):  # a second run into out is refused until this one ends
+        if state is not None:
+            if state.get("task") != task.name:
+                raise ValueError(
+                    f"the checkpoint in {out} is of the {state.get('task')!r} task, not {task.name!r}: "
+                    f"resume it as its own task (nothing was written)"
+                )
+            if state["config"] != run_config:
+                raise ValueError(
+                    f"the checkpoint in {out} was made with another configuration:\n{state['config']}\n"
+                    f"vs now\n{run_config}\nresume with the same settings, or start a new run in another folder"
+                )
+            remove_temporaries(out)
+            if hook is not None and state.get("hook") is not None:
+                hook.load_state_dict(state["hook"])
+        config = dict(run_config)  # results.json's: the task's extras next to the shared settings
+        config.update(config.pop("extra"))
+        results: dict[str, Any] = state["results"] if state is not None else {
+            "task": task.name, "config": config, "algorithms": {}
+        }
+        # a new run keeps an earlier finished run's record until it has results of its own
+        keep_earlier = [not resume and holds_finished_run(out / "results.json")]
+        latest: list[dict | None] = [None]
 
-    def write_results() -> None:
-        results["algorithms"] = {a: results["algorithms"][a] for a in cfg.algos if a in results["algorithms"]}
-        atomic_write_json(out / "results.json", results)
-        keep_earlier[0] = False
+        def write_results() -> None:
+            results["algorithms"] = {a: results["algorithms"][a] for a in cfg.algos if a in results["algorithms"]}
+            atomic_write_json(out / "results.json", results)
+            keep_earlier[0] = False
 
-    # the units of a run in worker processes: their trial ranges, and the finished ranges'
-    # entries until all of an algorithm's are in (checkpointed, so a resume keeps them)
-    store = {"plan": {}, "parts": {}} if state is None else {"plan": state.get("plan", {}),
-                                                            "parts": state.get("parts", {})}
+        # the units of a run in worker processes: their trial ranges, and the finished ranges'
+        # entries until all of an algorithm's are in (checkpointed, so a resume keeps them)
+        store = {"plan": {}, "parts": {}} if state is None else {"plan": state.get("plan", {}),
+                                                                "parts": state.get("parts", {})}
 
-    def write(current: dict | None) -> None:
-        payload = {"task": task.name, "config": run_config, "results": results, "current": current,
-                   "hook": None if hook is None else hook.state_dict(), **store}
-        atomic_save(lambda p: torch.save(payload, p), out / "checkpoint.pt")
+        def write(current: dict | None) -> None:
+            payload = {"task": task.name, "config": run_config, "results": results, "current": current,
+                       "hook": None if hook is None else hook.state_dict(), **store}
+            atomic_save(lambda p: torch.save(payload, p), out / "checkpoint.pt")
 
-    # (30 CMA-ES states of 494 dims are ~180 MB a checkpoint)
-    throttle = Throttle(cfg.checkpoint_every, write)
+        # (30 CMA-ES states of 494 dims are ~180 MB a checkpoint)
+        throttle = Throttle(cfg.checkpoint_every, write)
 
-    def save(current: dict | None, force: bool = False) -> None:
-        latest[0] = current
-        throttle(current, force)
+        def save(current: dict | None, force: bool = False) -> None:
+            latest[0] = current
+            throttle(current, force)
 
-    def partial(algo: str, trials: tuple[int, int] | None = None) -> dict | None:
-        """Where ``algo`` (its ``trials``) stopped: the checkpoint's running algorithm, or a worker's part."""
-        current = state["current"] if state is not None else None
-        if trials is None and current and current["algo"] == algo:
-            return current
-        path = part_path(out, algo, trials)
-        return torch.load(path, weights_only=False) if resume and path.is_file() else None
+        def partial(algo: str, trials: tuple[int, int] | None = None) -> dict | None:
+            """Where ``algo`` (its ``trials``) stopped: the checkpoint's running algorithm, or a worker's part."""
+            current = state["current"] if state is not None else None
+            if trials is None and current and current["algo"] == algo:
+                return current
+            path = part_path(out, algo, trials)
+            return torch.load(path, weights_only=False) if resume and path.is_file() else None
 
-    def finished(algo: str, entry: dict) -> None:
-        results["algorithms"][algo] = entry
-        store["plan"].pop(algo, None)
-        store["parts"].pop(algo, None)
-        write_results()
-        save(None, force=True)
-        remove_parts(out, algo)
-        if after_each is not None:
-            after_each(results)
-
-    def broken(algo: str, current: dict | None, exc: Exception) -> None:
-        if not keep_earlier[0]:  # keep what was learned: results.json says how far it got and why
-            save_broken_run(out, results, current, exc)
-
-    pending = [a for a in cfg.algos if a not in results["algorithms"]]  # others finished before
-    if not resume:  # a new run in an old run's folder must not continue that run's parts
-        for algo in pending:
+        def finished(algo: str, entry: dict) -> None:
+            results["algorithms"][algo] = entry
+            store["plan"].pop(algo, None)
+            store["parts"].pop(algo, None)
+            write_results()
+            save(None, force=True)
             remove_parts(out, algo)
-    if workers > 1 and len(pending) > 1:
-        run_task_in_workers(task, cfg, out, pending, workers, make_task, store, partial, finished, broken, save,
-                            logger, progress)
-    for algo in pending if workers <= 1 or len(pending) <= 1 else ():
-        try:  # (a worker run's finished trial ranges are not needed: one process runs all trials)
-            entry = run_algorithm(task, algo, cfg, progress=progress, logger=logger, resume=partial(algo),
-                                  checkpoint=save)
-        except Exception as exc:
-            broken(algo, latest[0], exc)
-            raise
-        finished(algo, entry)
-    write_results()  # also on the resume of a finished run: rebuilds a lost or damaged file
-    return results
+            if after_each is not None:
+                after_each(results)
+
+        def broken(algo: str, current: dict | None, exc: Exception) -> None:
+            if not keep_earlier[0]:  # keep what was learned: results.json says how far it got and why
+                save_broken_run(out, results, current, exc)
+
+        pending = [a for a in cfg.algos if a not in results["algorithms"]]  # others finished before
+        if not resume:  # a new run in an old run's folder must not continue that run's parts
+            for algo in pending:
+                remove_parts(out, algo)
+        if workers > 1 and len(pending) > 1:
+            run_task_in_workers(task, cfg, out, pending, workers, make_task, store, partial, finished, broken, save,
+                                logger, progress)
+        for algo in pending if workers <= 1 or len(pending) <= 1 else ():
+            try:  # (a worker run's finished trial ranges are not needed: one process runs all trials)
+                entry = run_algorithm(task, algo, cfg, progress=progress, logger=logger, resume=partial(algo),
+                                      checkpoint=save)
+            except Exception as exc:
+                broken(algo, latest[0], exc)
+                raise
+            finished(algo, entry)
+        write_results()  # also on the resume of a finished run: rebuilds a lost or damaged file
+        return results

@@ -1,21 +1,94 @@
 """Files a run writes: atomic writes (an interrupted run keeps the last complete file), the
-run's checkpoint, and the ``results.json`` of a finished or a broken run."""
+run's checkpoint, the ``results.json`` of a finished or a broken run, and the lock of a
+folder a run is writing in."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 import os
 import tempfile
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["TEMP_MARK", "atomic_save", "atomic_write_json", "holds_finished_run", "load_checkpoint",
-           "remove_temporaries", "save_broken_run"]
+__all__ = ["LOCK_NAME", "TEMP_MARK", "FolderInUseError", "atomic_save", "atomic_write_json", "holds_finished_run",
+           "load_checkpoint", "locked_folder", "remove_temporaries", "save_broken_run"]
 
 #: Marks the name of a file being written by :func:`atomic_save`: ``<stem>.tmp-XXXXXXXX<suffix>``
 #: (the suffix kept, for writers that choose the format by it). A killed run leaves it behind.
 TEMP_MARK = ".tmp-"
+
+#: The lock file of a folder a run is writing in (:func:`locked_folder`): the run's pid.
+LOCK_NAME = "run.lock"
+
+
+class FolderInUseError(RuntimeError):
+    """Another live process holds the folder's lock (:func:`locked_folder`)."""
+
+
+def _holder(lock: Path) -> int | None:
+    """The pid in ``lock``; None if there is no lock, 0 if it holds no pid."""
+    try:
+        text = lock.read_text().strip()
+    except FileNotFoundError:
+        return None
+    return int(text) if text.isdigit() else 0
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def locked_folder(folder: Path) -> Iterator[None]:
+    """Hold ``folder/run.lock`` (:data:`LOCK_NAME`, this process's pid, created atomically,
+    the folder made if missing) while the block runs, and remove it at the end, also on an
+    exception. Within a block of the same process it does nothing (an outer block holds it).
+
+    A lock left by a process that is no longer alive (a killed run) is taken over, with a
+    ``RuntimeWarning``.
+
+    Raises:
+        FolderInUseError: a live process holds the lock (its pid in the message).
+    """
+    lock = Path(folder) / LOCK_NAME
+    me = os.getpid()
+    if _holder(lock) == me:
+        yield
+        return
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            break
+        except FileExistsError:
+            pid = _holder(lock)
+            if pid is None:  # removed meanwhile: try again
+                continue
+            if pid and _alive(pid):
+                raise FolderInUseError(
+                    f"{folder} is in use by the run of process {pid} (its lock {lock}): wait for that run to "
+                    f"end or choose another output folder; if no such run is going, delete {lock}"
+                ) from None
+            left = f"process {pid}, which is no longer running" if pid else "a run that wrote no pid into it"
+            warnings.warn(f"{lock} was left by {left}: this run takes it over", RuntimeWarning, stacklevel=3)
+            lock.unlink(missing_ok=True)
+    with os.fdopen(fd, "w") as f:
+        f.write(f"{me}\n")
+    try:
+        yield
+    finally:
+        if _holder(lock) == me:
+            lock.unlink()
 
 
 def _publish(tmp: str, path: Path) -> None:
@@ -54,12 +127,25 @@ def remove_temporaries(folder: Path) -> list[Path]:
     return left
 
 
+def _finite_or_null(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, infinity) as None, in its dicts, lists and tuples."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_null(v) for v in obj]
+    return obj
+
+
 def atomic_write_json(path: Path, obj: Any) -> None:
-    """Write JSON so that an interrupted run leaves the previous complete file."""
+    """Write ``obj`` as strict JSON (a non-finite number, e.g. the NaN return of a run that
+    failed on NaN rewards, as ``null``) so that an interrupted run leaves the previous
+    complete file."""
 
     def write(tmp: str) -> None:
         with open(tmp, "w") as f:
-            json.dump(obj, f, indent=1)
+            json.dump(_finite_or_null(obj), f, indent=1, allow_nan=False)
             f.flush()
             os.fsync(f.fileno())
 

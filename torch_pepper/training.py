@@ -22,13 +22,13 @@ from torchrl.envs import EnvBase, SerialEnv, StepCounter, TransformedEnv
 
 from .envs.features import (FEATURE_KINDS, ObservationFeatures, TimeFeatures, feature_transform, find_transform,
                             statistics)
-from .envs.rollouts import EnvEpisodes, flat_batch
+from .envs.rollouts import EnvEpisodes, action_dim, flat_batch
 from .functional import valid_mask
 from .names import SPACES, missing_extra
 from .objectives.weighting import make_weighting
 from .runner import IterationHook, RunConfig, Task, run_task
 from .search.registry import ADAPTIVE_EPSILON
-from .storage import atomic_save
+from .storage import atomic_save, locked_folder
 
 __all__ = ["default_init_variance", "train"]
 
@@ -177,7 +177,8 @@ def train(
     """Learn a policy ``a_t = Theta phi_t`` on the env ``make_env()`` returns.
 
     Args:
-        make_env: returns a torchrl ``EnvBase`` with continuous actions ``(*batch, d)``:
+        make_env: returns a torchrl ``EnvBase`` with continuous actions ``(*batch, d)`` (or
+            ``(*batch, *shape)``: ``d`` is their count per row, 1 for a Box of shape ``()``):
             unbatched (then ``rollouts`` copies are stepped side by side in a torchrl
             ``SerialEnv``, and ``trials`` copies evaluate the mean policies) or with one batch
             dim of parallel copies (e.g. ``GymEnv(name, num_envs=n)``: rows are played ``n``
@@ -255,7 +256,7 @@ def train(
         if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
             raise ValueError(f"train needs continuous actions; {env_name} has {type(action_spec).__name__} "
                              f"actions of dtype {action_spec.dtype}")
-        d = action_spec.shape[-1]
+        d = action_dim(rollout_env)
         p = rollout_env.observation_spec["features"].shape[-1]
         episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=trials, seed=seed)
         obs = episodes.observation["rollout"]
@@ -278,11 +279,12 @@ def train(
                     temperature=temperature, on_iteration=hook, dtype=torch.float64, weighting=weighting, space=space)
         with tempfile.TemporaryDirectory(prefix="torch-pepper-") as scratch:
             folder = Path(scratch if out is None else out)
-            folder.mkdir(parents=True, exist_ok=True)
-            results = run_task(task, cfg, folder, progress=progress, logger=logger, resume=resume)
-            if out is not None:
-                policies = {a: dict(v, features=features, max_steps=T, env=env_name) for a, v in hook.policies.items()}
-                atomic_save(lambda path: torch.save(policies, path), folder / "policies.pt")
+            with locked_folder(folder):  # policies.pt too
+                results = run_task(task, cfg, folder, progress=progress, logger=logger, resume=resume)
+                if out is not None:
+                    policies = {a: dict(v, features=features, max_steps=T, env=env_name)
+                                for a, v in hook.policies.items()}
+                    atomic_save(lambda path: torch.save(policies, path), folder / "policies.pt")
         return results
     finally:
         for e in {id(x): x for x in (env, eval_base, first)}.values():

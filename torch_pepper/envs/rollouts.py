@@ -14,7 +14,7 @@ from ..functional import valid_mask
 from ..policies import THETA_KEY
 from .features import ObservationFeatures, RunningMoments, find_transform, statistics
 
-__all__ = ["EnvEpisodes", "flat_batch"]
+__all__ = ["EnvEpisodes", "action_dim", "flat_batch"]
 
 
 def flat_batch(env: EnvBase) -> int:
@@ -24,10 +24,16 @@ def flat_batch(env: EnvBase) -> int:
     return env.batch_size.numel()
 
 
+def action_dim(env: EnvBase) -> int:
+    """``d``: the action entries of one row of ``env``, read past its batch dims (the single
+    env's action space: a Box of shape ``()`` has 1, a vector env's copies are not actions)."""
+    return env.action_spec.shape[len(env.batch_size):].numel()
+
+
 def _action_bounds(env: EnvBase, dtype: torch.dtype) -> tuple[Tensor, Tensor] | None:
     spec = env.action_spec
     if isinstance(spec, Bounded):
-        d = spec.shape[-1]
+        d = action_dim(env)
         low, high = spec.space.low.reshape(-1, d)[0].to(dtype), spec.space.high.reshape(-1, d)[0].to(dtype)
         if torch.isfinite(low).all() and torch.isfinite(high).all():
             return low, high
