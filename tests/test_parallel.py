@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from test_resume import strip_seconds
+from torch_pepper.parallel import part_path
 from torch_pepper.runner import IterationHook, RunConfig, run_task
 from torch_pepper.tasks.arm import FinalMeans, make_task
 
@@ -35,9 +36,9 @@ class CrashOnce(FinalMeans):
             raise RuntimeError("simulator died")
 
 
-def run(out, cfg, hook, workers):
+def run(out, cfg, hook, workers, resume=False):
     build = partial(make_task, num_joints=5, on_iteration=hook)
-    return run_task(build(), cfg, out, progress=False, workers=workers, make_task=build)
+    return run_task(build(), cfg, out, progress=False, workers=workers, make_task=build, resume=resume)
 
 
 def test_workers_give_the_results_of_one_process_and_gather_the_hook(tmp_path):
@@ -71,6 +72,24 @@ def test_a_failing_worker_leaves_its_record_and_resumes_from_its_own_checkpoint(
                        resume=True, workers=2, make_task=partial(make_task, num_joints=5, on_iteration=hook))
     assert strip_seconds(resumed) == strip_seconds(full)
     assert hook.marker.exists() and set(hook.means) == set(cfg.algos)
+
+
+def test_an_unreadable_worker_checkpoint_is_discarded_and_its_unit_runs_again(tmp_path):
+    """A part a worker left (here ``cmaes``'s, beside a run stopped in ``pepper``; a range's,
+    ``checkpoint.cmaes.0-2.pt``, is read the same way), truncated after a kill: the resume
+    warns once, deletes it and runs that unit from the start."""
+    cfg = config(algos=["pepper", "cmaes"], iterations=3)
+    full = run(tmp_path / "full", cfg, FinalMeans(cfg.iterations, cfg.trials), workers=1)
+    hook = CrashOnce(cfg.iterations, cfg.trials, "pepper", 2, tmp_path / "died")
+    with pytest.raises(RuntimeError, match="simulator died"):
+        run(tmp_path / "cut", cfg, hook, workers=1)
+    part = part_path(tmp_path / "cut", "cmaes")
+    torch.save({"algo": "cmaes", "iteration": 1}, part)
+    part.write_bytes(part.read_bytes()[:100])  # truncated: torch's zip reader fails on it
+    with pytest.warns(RuntimeWarning, match=f"{part.name} is truncated.*discarded") as caught:
+        resumed = run(tmp_path / "cut", cfg, hook, workers=1, resume=True)
+    assert len([w for w in caught if "discarded" in str(w.message)]) == 1 and not part.exists()
+    assert strip_seconds(resumed) == strip_seconds(full)
 
 
 class Keeps(IterationHook):

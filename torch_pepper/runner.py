@@ -25,6 +25,7 @@ from .storage import (
     atomic_write_json,
     holds_finished_run,
     load_checkpoint,
+    load_part,
     locked_folder,
     remove_temporaries,
     save_broken_run,
@@ -374,8 +375,7 @@ def run_task(
             current = state["current"] if state is not None else None
             if trials is None and current and current["algo"] == algo:
                 return current
-            path = part_path(out, algo, trials)
-            return torch.load(path, weights_only=False) if resume and path.is_file() else None
+            return load_part(part_path(out, algo, trials)) if resume else None
 
         def finished(algo: str, entry: dict) -> None:
             results["algorithms"][algo] = entry

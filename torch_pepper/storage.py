@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["LOCK_NAME", "TEMP_MARK", "FolderInUseError", "atomic_save", "atomic_write_json", "holds_finished_run",
-           "load_checkpoint", "locked_folder", "remove_temporaries", "save_broken_run"]
+           "load_checkpoint", "load_part", "locked_folder", "remove_temporaries", "save_broken_run"]
 
 #: Marks the name of a file being written by :func:`atomic_save`: ``<stem>.tmp-XXXXXXXX<suffix>``
 #: (the suffix kept, for writers that choose the format by it). A killed run leaves it behind.
@@ -178,14 +178,37 @@ def load_checkpoint(out: Path) -> dict:
     try:
         state = torch.load(path, weights_only=False)
     except Exception as exc:  # a truncated or foreign file fails in many ways (EOFError, UnpicklingError, ...)
-        reason = " ".join(f"{type(exc).__name__}: {exc}".split())[:200]
         raise ValueError(
-            f"{path} is truncated or not a checkpoint ({reason}), so {out} holds no usable checkpoint: "
+            f"{path} is truncated or not a checkpoint ({_reason(exc)}), so {out} holds no usable checkpoint: "
             "start a new run"
         ) from exc
     if not (isinstance(state, dict) and isinstance(state.get("config"), dict)):
         raise ValueError(f"{path} is not a run's checkpoint, so {out} cannot be resumed: start a new run")
     return state
+
+
+def load_part(path: Path) -> dict | None:
+    """A worker's checkpoint of its unit (``checkpoint.<algo>[.<lo>-<hi>].pt``), None if there
+    is none. One that cannot be read (truncated, e.g. by a kill) is deleted, with a
+    ``RuntimeWarning``: its unit (an algorithm, or a range of its trials) then runs again
+    from the start."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        return torch.load(path, weights_only=False)
+    except Exception as exc:  # as in load_checkpoint: EOFError, RuntimeError of the zip reader, ...
+        path.unlink()
+        warnings.warn(f"{path} is truncated or not a checkpoint ({_reason(exc)}): it is discarded and "
+                      "the algorithm or trials it held run again from the start", RuntimeWarning, stacklevel=2)
+        return None
+
+
+def _reason(exc: BaseException) -> str:
+    """An exception as one short line."""
+    return " ".join(f"{type(exc).__name__}: {exc}".split())[:200]
 
 
 def holds_finished_run(path: Path) -> bool:
