@@ -5,6 +5,7 @@ import inspect
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from importlib import metadata, import_module
@@ -311,6 +312,23 @@ def test_a_second_run_into_a_folder_in_use_is_one_line_and_exit_2(finished, caps
         assert snapshot(finished) == before
 
 
+def test_a_failed_new_run_beside_a_finished_one_does_not_offer_to_resume_that_one(tmp_path, finished, monkeypatch,
+                                                                                     capsys):
+    out = tmp_path / "run"
+    shutil.copytree(finished, out)
+    for path in out.iterdir():  # the earlier run ended a minute ago
+        os.utime(path, (path.stat().st_atime - 60, path.stat().st_mtime - 60))
+
+    def dying(self, theta):  # at the first evaluation, before the new run's first checkpoint
+        raise RuntimeError("simulator died")
+
+    monkeypatch.setattr(BukinEnv, "episode", dying)
+    assert main(["bukin", *TINY, "--checkpoint-every", "0", "--out", str(out)]) == 1
+    err = one_line(capsys)
+    assert "simulator died" in err and "--resume" not in err  # it would continue the finished run
+    assert snapshot(out) == snapshot(finished)  # the finished run's record stays
+
+
 # ---- loggers -------------------------------------------------------------------------------
 
 
@@ -318,6 +336,11 @@ def test_csv_logger_writes_every_tasks_metrics(tmp_path):
     assert main(["bukin", *TINY[:-1], "csv", "--out", str(tmp_path)]) == 0
     rows = (tmp_path / "bukin" / "scalars" / "pepper" / "return_mean.csv").read_text().splitlines()
     assert len(rows) == 4  # iterations 0..3
+
+
+def test_csv_logger_makes_no_empty_folders(tmp_path):
+    assert main(["bukin", *TINY[:-1], "csv", "--out", str(tmp_path)]) == 0
+    assert [p.name for p in (tmp_path / "bukin").iterdir()] == ["scalars"]  # no videos/, no texts/
 
 
 def test_tensorboard_logger(tmp_path):

@@ -70,10 +70,6 @@ def test_gym_command_writes_results_curves_and_policies(tmp_path, capsys):
 def test_gym_mistakes_end_in_one_line(tmp_path, capsys):
     assert main(["gym", "--out", str(tmp_path / "x")]) == 2
     assert "needs ENV_ID" in capsys.readouterr().err
-    assert main(["gym", "NoSuchEnv-v0", "--out", str(tmp_path / "y"), *TINY]) == 1
-    err = capsys.readouterr().err
-    assert err.startswith("torch-pepper: the run failed: ValueError: Gymnasium cannot make 'NoSuchEnv-v0'")
-    assert err.count("\n") == 1
     assert main(["gym", "Pendulum-v1", "--features", "pixels", "--out", str(tmp_path / "z")]) == 2
     assert "expected one of time, observation" in capsys.readouterr().err
 
@@ -103,3 +99,19 @@ def test_a_zero_dimensional_action_is_one_action_dim(tmp_path, scalar_env):
     res = json.loads((out / "results.json").read_text())
     assert len(res["algorithms"]["pepper"]["return_mean"]) == 3 and res["config"]["latent_dim"] == 1
     assert torch.load(out / "policies.pt")["pepper"]["mean"].shape == (2, 1, 3)  # d = 1; the 2 states and 1
+
+
+@pytest.mark.parametrize("env, features, named", [
+    ("NoSuchEnv-v0", "observation", "torch-pepper: Gymnasium cannot make 'NoSuchEnv-v0'"),
+    ("CartPole-v1", "observation", "torch-pepper: train needs continuous actions; CartPole-v1 has OneHot actions"),
+    ("unlimited", "time", "torch-pepper: the env has no time limit of its own: give --max-steps T (the episode"),
+])
+def test_an_env_the_run_cannot_use_is_a_usage_error_that_leaves_nothing(tmp_path, capsys, scalar_env, env, features,
+                                                                        named):
+    env_id = scalar_env.get(env, env)
+    out = tmp_path / "runs" / "gym"  # with the default csv logger
+    assert main(["gym", env_id, "--features", features, "--iterations", "1", "--rollouts", "2", "--no-progress",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(named) and err.count("\n") == 1, err
+    assert list(tmp_path.iterdir()) == []

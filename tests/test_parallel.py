@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from test_resume import strip_seconds
-from torch_pepper.parallel import part_path
+from torch_pepper.parallel import merge_trials, part_path
 from torch_pepper.runner import IterationHook, RunConfig, run_task
 from torch_pepper.tasks.arm import FinalMeans, make_task
 
@@ -90,6 +90,14 @@ def test_an_unreadable_worker_checkpoint_is_discarded_and_its_unit_runs_again(tm
         resumed = run(tmp_path / "cut", cfg, hook, workers=1, resume=True)
     assert len([w for w in caught if "discarded" in str(w.message)]) == 1 and not part.exists()
     assert strip_seconds(resumed) == strip_seconds(full)
+
+
+def test_a_split_algorithms_seconds_are_wall_time():
+    """Its trial ranges run side by side: the slowest range's time, not their sum."""
+    parts = [{"per_trial": {"return": [[1.0, 2.0]]}, "final": {"return": [1.0, 2.0]}, "seconds": 3.0},
+             {"per_trial": {"return": [[4.0]]}, "final": {"return": [4.0]}, "seconds": 2.0}]
+    entry = merge_trials(parts)
+    assert entry["seconds"] == 3.0 and entry["return_mean"] == [7.0 / 3] and entry["final"]["return"] == [1.0, 2.0, 4.0]
 
 
 class Keeps(IterationHook):

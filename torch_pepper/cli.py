@@ -275,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from threadpoolctl import threadpool_limits
 
+    from .envs.rollouts import EnvSetupError
     from .loggers import make_logger
     from .runner import RunConfig
     from .storage import FolderInUseError, locked_folder
@@ -297,11 +298,16 @@ def main(argv: list[str] | None = None) -> int:
     except FolderInUseError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 2
+    except EnvSetupError as exc:  # found before the run wrote anything: a mistake of the command line
+        fix = "" if exc.keyword is None else f": give --{exc.keyword.replace('_', '-')} {exc.value}"
+        print(f"{PROG}: {' '.join((exc.problem + fix).split())}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted{_what_is_left(spec, out, started)}", file=sys.stderr)
+        print(f"{PROG}: interrupted{_what_is_left(spec, out, started, resume)}", file=sys.stderr)
         return 130
     except Exception as exc:
-        print(f"{PROG}: the run failed: {_one_line(exc)}{_what_is_left(spec, out, started)}", file=sys.stderr)
+        print(f"{PROG}: the run failed: {_one_line(exc)}{_what_is_left(spec, out, started, resume)}",
+              file=sys.stderr)
         return 1
     results = out / "results.json"
     if not results.is_file():
@@ -311,13 +317,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _what_is_left(spec: TaskSpec, out: Path, started: float) -> str:
-    """``"; the results so far are in ...; continue with ..."`` for what the failed run wrote."""
+def _what_is_left(spec: TaskSpec, out: Path, started: float, resume: bool) -> str:
+    """``"; the results so far are in ...; continue with ..."`` for what the failed run wrote:
+    the resume only of this run's checkpoint (a new run that failed before its first one left
+    an earlier run's, which a resume would continue)."""
     fresh = lambda p: p.is_file() and p.stat().st_mtime >= started - 1  # noqa: E731
     text = ""
     if fresh(out / "results.json"):
         text += f"; the results so far are in {out / 'results.json'}"
-    if (out / "checkpoint.pt").is_file():
+    if resume or fresh(out / "checkpoint.pt"):
         text += f"; continue with: {PROG} {spec.name} --resume {out}"
     return text
 

@@ -7,6 +7,7 @@ installed by the extras ``torch-pepper[tensorboard]`` and ``torch-pepper[wandb]`
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 from pathlib import Path
 
@@ -38,12 +39,23 @@ def check_logger(kind: str) -> None:
 
 
 def make_logger(kind: str, out: Path, experiment: str):
-    """A torchrl logger writing under ``out`` (csv: ``out/<experiment>/scalars/*.csv``,
+    """A torchrl logger writing under ``out`` (csv: ``out/<experiment>/scalars/<algo>/*.csv``,
     tensorboard: ``out/<experiment>/events.*``, wandb: a run named ``experiment`` with its
-    files in ``out``), or None for ``"none"``."""
+    files in ``out``), or None for ``"none"``.
+
+    torchrl's csv logger makes ``scalars/``, ``videos/`` and ``texts/`` at once; the empty ones
+    are removed here (a scalar's file makes its folder when it is logged), so a run that logs
+    no video leaves no ``videos/``, and one that fails before its first metric leaves nothing.
+    """
     check_logger(kind)
     if kind == "none":
         return None
     from torchrl.record.loggers import get_logger
 
-    return get_logger(kind, logger_name=str(out), experiment_name=experiment)
+    logger = get_logger(kind, logger_name=str(out), experiment_name=experiment)
+    if kind == "csv":
+        folder = Path(out) / experiment
+        for empty in (folder / "videos", folder / "texts", folder / "scalars", folder):
+            with contextlib.suppress(OSError):  # not empty (a resumed run's): kept
+                empty.rmdir()
+    return logger

@@ -181,7 +181,7 @@ def run_in_processes(
 def merge_trials(parts: Sequence[dict]) -> dict[str, Any]:
     """The results entry of all trials from the entries of consecutive trial ranges
     (``run_algorithm(trials=...)``, in trial order): the same numbers as one run of all of
-    them (``seconds``: their sum)."""
+    them. ``seconds`` is wall time, the slowest range's: the ranges run side by side."""
     import torch
 
     from .runner import _stats
@@ -194,7 +194,7 @@ def merge_trials(parts: Sequence[dict]) -> dict[str, Any]:
         entry[f"{k}_mean"] = [mu for mu, _ in stats]
         entry[f"{k}_std"] = [sd for _, sd in stats]
     entry["final"] = {k: [x for part in parts for x in part["final"][k]] for k in parts[0]["final"]}
-    entry["seconds"] = sum(part["seconds"] for part in parts)
+    entry["seconds"] = max(part["seconds"] for part in parts)
     if "latent_dim" in parts[0]:  # a mean over trials: weighted by each range's trials
         sizes = [len(part["final"]["return"]) for part in parts]
         entry["latent_dim"] = [sum(n * part["latent_dim"][it] for n, part in zip(sizes, parts)) / sum(sizes)

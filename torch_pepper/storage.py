@@ -50,9 +50,11 @@ def _alive(pid: int) -> bool:
 
 @contextlib.contextmanager
 def locked_folder(folder: Path) -> Iterator[None]:
-    """Hold ``folder/run.lock`` (:data:`LOCK_NAME`, this process's pid, created atomically,
-    the folder made if missing) while the block runs, and remove it at the end, also on an
-    exception. Within a block of the same process it does nothing (an outer block holds it).
+    """Hold ``folder/run.lock`` (:data:`LOCK_NAME`, this process's pid, created atomically)
+    while the block runs, and remove it at the end, also on an exception. The folder is made
+    if missing, and removed again (with the parents made for it) if the block left it empty,
+    e.g. a run that failed before writing anything. Within a block of the same process it does
+    nothing (an outer block holds it).
 
     A lock left by a process that is no longer alive (a killed run) is taken over, with a
     ``RuntimeWarning``.
@@ -65,6 +67,7 @@ def locked_folder(folder: Path) -> Iterator[None]:
     if _holder(lock) == me:
         yield
         return
+    made = [p for p in (lock.parent, *lock.parent.parents) if not p.exists()]  # innermost first
     lock.parent.mkdir(parents=True, exist_ok=True)
     while True:
         try:
@@ -89,6 +92,11 @@ def locked_folder(folder: Path) -> Iterator[None]:
     finally:
         if _holder(lock) == me:
             lock.unlink()
+        for empty in made:
+            try:
+                empty.rmdir()
+            except OSError:  # not empty: the run's files
+                break
 
 
 def _publish(tmp: str, path: Path) -> None:

@@ -22,7 +22,7 @@ from torchrl.envs import EnvBase, SerialEnv, StepCounter, TransformedEnv
 
 from .envs.features import (FEATURE_KINDS, ObservationFeatures, TimeFeatures, feature_transform, find_transform,
                             statistics)
-from .envs.rollouts import EnvEpisodes, action_dim, flat_batch
+from .envs.rollouts import EnvEpisodes, EnvSetupError, action_dim, flat_batch
 from .functional import valid_mask
 from .names import SPACES, missing_extra
 from .objectives.weighting import make_weighting
@@ -221,6 +221,11 @@ def train(
         the ``results.json`` dict: ``{"task", "config", "algorithms": {NAME: {"return_mean":
         [...], "return_std": [...], "length_mean": [...], "final": {...}, ...}}}``, index 0 =
         the initial mean policy.
+
+    Raises:
+        EnvSetupError: (a ``ValueError``, :mod:`torch_pepper.envs.rollouts`) the env cannot be
+            trained on as given -- Gymnasium cannot make it, its actions are discrete, it has no
+            time limit and ``max_steps`` is None, ... -- found before anything is written.
     """
     if features not in FEATURE_KINDS:
         raise ValueError(f"features must be one of {', '.join(FEATURE_KINDS)}, got {features!r}")
@@ -240,7 +245,7 @@ def train(
     try:
         T = max_steps if max_steps is not None else _episode_length(first)
         if T is None:
-            raise ValueError("the env has no time limit of its own: pass max_steps=T (the episode length)")
+            raise EnvSetupError("the env has no time limit of its own", "max_steps", "T (the episode length)")
         if isinstance(T, bool) or not isinstance(T, int) or T < 1:
             raise ValueError(f"max_steps must be a whole number >= 1, got {T!r}")
         env_name = _env_name(first)
@@ -254,8 +259,8 @@ def train(
             eval_base, feature_transform(features, **transform), auto_unwrap=False)
         action_spec = rollout_env.action_spec
         if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
-            raise ValueError(f"train needs continuous actions; {env_name} has {type(action_spec).__name__} "
-                             f"actions of dtype {action_spec.dtype}")
+            raise EnvSetupError(f"train needs continuous actions; {env_name} has {type(action_spec).__name__} "
+                                f"actions of dtype {action_spec.dtype}")
         d = action_dim(rollout_env)
         p = rollout_env.observation_spec["features"].shape[-1]
         episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=trials, seed=seed)
@@ -273,7 +278,8 @@ def train(
                    "temperature": temperature, "space": space, **(extra or {})},
         )
         if isinstance(cfg.latent_dim, int) and cfg.latent_dim > d:
-            raise ValueError(f"latent_dim {cfg.latent_dim} exceeds the env's {d} action dims; give 1 to {d} or 'auto'")
+            raise EnvSetupError(f"latent_dim {cfg.latent_dim} exceeds the env's {d} action dims; give 1 to {d} or "
+                                "'auto'")
         hook = _EnvState(episodes)
         task = Task(name=name or env_name, env=episodes, action_dim=d, feature_dim=p, metrics=_metrics,
                     temperature=temperature, on_iteration=hook, dtype=torch.float64, weighting=weighting, space=space)

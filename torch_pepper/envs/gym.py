@@ -9,6 +9,7 @@ from typing import Any
 
 from torchrl.envs import EnvBase
 
+from .rollouts import EnvSetupError
 
 __all__ = ["GymFactory", "mujoco_warnings_as_python_warnings"]
 
@@ -49,7 +50,7 @@ class GymFactory:
                                    vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
                                    **self.make_kwargs)
         except gym.error.Error as exc:  # an unknown id, a missing dependency (e.g. mujoco)
-            raise ValueError(f"Gymnasium cannot make {self.env_id!r}: {exc}") from exc
+            raise EnvSetupError(f"Gymnasium cannot make {self.env_id!r}: {exc}") from exc
         # torchrl logs at INFO how it finds the specs of Gymnasium's info entries (a dummy step)
         torchrl_log = logging.getLogger("torchrl")
         level = torchrl_log.level

@@ -14,13 +14,28 @@ from ..functional import valid_mask
 from ..policies import THETA_KEY
 from .features import ObservationFeatures, RunningMoments, find_transform, statistics
 
-__all__ = ["EnvEpisodes", "action_dim", "flat_batch"]
+__all__ = ["EnvEpisodes", "EnvSetupError", "action_dim", "flat_batch"]
+
+
+class EnvSetupError(ValueError):
+    """The env cannot be trained on as it was given (an id Gymnasium does not know, discrete
+    actions, no time limit, ...): raised while the envs are built, before a run writes anything.
+
+    Attributes:
+        problem: what is wrong.
+        keyword, value: the ``train`` argument that fixes it and a value to give it (the
+            message then ends "pass keyword=value"), or None and "": the message is the problem.
+    """
+
+    def __init__(self, problem: str, keyword: str | None = None, value: str = "") -> None:
+        self.problem, self.keyword, self.value = problem, keyword, value
+        super().__init__(problem if keyword is None else f"{problem}: pass {keyword}={value}")
 
 
 def flat_batch(env: EnvBase) -> int:
     if len(env.batch_size) > 1:
-        raise ValueError(f"make_env() returned an env with batch size {tuple(env.batch_size)}; train takes an "
-                         "unbatched env or one batch dim of parallel copies, e.g. GymEnv(..., num_envs=n)")
+        raise EnvSetupError(f"make_env() returned an env with batch size {tuple(env.batch_size)}; train takes an "
+                            "unbatched env or one batch dim of parallel copies, e.g. GymEnv(..., num_envs=n)")
     return env.batch_size.numel()
 
 
