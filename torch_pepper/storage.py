@@ -61,6 +61,13 @@ def locked_folder(folder: Path) -> Iterator[None]:
 
     Raises:
         FolderInUseError: a live process holds the lock (its pid in the message).
+
+    >>> with tempfile.TemporaryDirectory() as scratch:
+    ...     folder = Path(scratch) / "run"
+    ...     with locked_folder(folder):
+    ...         held = (folder / LOCK_NAME).read_text() == f"{os.getpid()}\\n"
+    ...     print(held, folder.exists())  # the folder it made, left empty: removed
+    True False
     """
     lock = Path(folder) / LOCK_NAME
     me = os.getpid()

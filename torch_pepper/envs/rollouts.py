@@ -41,7 +41,12 @@ def flat_batch(env: EnvBase) -> int:
 
 def action_dim(env: EnvBase) -> int:
     """``d``: the action entries of one row of ``env``, read past its batch dims (the single
-    env's action space: a Box of shape ``()`` has 1, a vector env's copies are not actions)."""
+    env's action space: a Box of shape ``()`` has 1, a vector env's copies are not actions).
+
+    >>> from torchrl.envs import PendulumEnv, SerialEnv
+    >>> action_dim(PendulumEnv()), action_dim(SerialEnv(3, PendulumEnv))
+    (1, 1)
+    """
     return env.action_spec.shape[len(env.batch_size):].numel()
 
 
