@@ -311,6 +311,9 @@ def run_task(
     checkpoints its algorithm to ``out/checkpoint.ALGO.pt`` (a resume with any number of
     workers continues from it), and the task's hook must have
     :meth:`IterationHook.merge`. The logger gets each algorithm's curves when it ends.
+
+    While it runs, ``out`` holds ``run.lock`` (:func:`~torch_pepper.storage.locked_folder`): a
+    second run into ``out`` meanwhile raises :class:`~torch_pepper.storage.FolderInUseError`.
     """
     cfg.check()
     hook = task.on_iteration

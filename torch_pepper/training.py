@@ -226,6 +226,8 @@ def train(
         EnvSetupError: (a ``ValueError``, :mod:`torch_pepper.envs.rollouts`) the env cannot be
             trained on as given -- Gymnasium cannot make it, its actions are discrete, it has no
             time limit and ``max_steps`` is None, ... -- found before anything is written.
+        FolderInUseError: (a ``RuntimeError``, :mod:`torch_pepper.storage`) another live run
+            is writing in ``out``.
     """
     if features not in FEATURE_KINDS:
         raise ValueError(f"features must be one of {', '.join(FEATURE_KINDS)}, got {features!r}")
