@@ -275,8 +275,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from threadpoolctl import threadpool_limits
 
+    from .envs.rollouts import EnvSetupError
     from .loggers import make_logger
     from .runner import RunConfig
+    from .storage import FolderInUseError, locked_folder
 
     torch.set_num_threads(args.threads)
     threadpool_limits(args.threads)  # numpy's BLAS too (pycma's eigendecompositions)
@@ -289,14 +291,23 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     options = {o.name: getattr(args, o.name) for o in spec.options if not o.in_config}
     try:
-        run = spec.load()
-        logger = make_logger(args.logger, out, spec.name)
-        run(cfg, out, progress=not args.no_progress, resume=resume, logger=logger, **options)
+        with locked_folder(out):  # the figures too: the run's last files
+            run = spec.load()
+            logger = make_logger(args.logger, out, spec.name)
+            run(cfg, out, progress=not args.no_progress, resume=resume, logger=logger, **options)
+    except FolderInUseError as exc:
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
+    except EnvSetupError as exc:  # found before the run wrote anything: a mistake of the command line
+        fix = "" if exc.keyword is None else f": give --{exc.keyword.replace('_', '-')} {exc.value}"
+        print(f"{PROG}: {' '.join((exc.problem + fix).split())}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted{_what_is_left(spec, out, started)}", file=sys.stderr)
+        print(f"{PROG}: interrupted{_what_is_left(spec, out, started, resume)}", file=sys.stderr)
         return 130
     except Exception as exc:
-        print(f"{PROG}: the run failed: {_one_line(exc)}{_what_is_left(spec, out, started)}", file=sys.stderr)
+        print(f"{PROG}: the run failed: {_one_line(exc)}{_what_is_left(spec, out, started, resume)}",
+              file=sys.stderr)
         return 1
     results = out / "results.json"
     if not results.is_file():
@@ -306,13 +317,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _what_is_left(spec: TaskSpec, out: Path, started: float) -> str:
-    """``"; the results so far are in ...; continue with ..."`` for what the failed run wrote."""
+def _what_is_left(spec: TaskSpec, out: Path, started: float, resume: bool) -> str:
+    """``"; the results so far are in ...; continue with ..."`` for what the failed run wrote:
+    the resume only of this run's checkpoint (a new run that failed before its first one left
+    an earlier run's, which a resume would continue)."""
     fresh = lambda p: p.is_file() and p.stat().st_mtime >= started - 1  # noqa: E731
     text = ""
     if fresh(out / "results.json"):
         text += f"; the results so far are in {out / 'results.json'}"
-    if (out / "checkpoint.pt").is_file():
+    if resume or fresh(out / "checkpoint.pt"):
         text += f"; continue with: {PROG} {spec.name} --resume {out}"
     return text
 

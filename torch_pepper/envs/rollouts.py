@@ -14,24 +14,64 @@ from ..functional import valid_mask
 from ..policies import THETA_KEY
 from .features import ObservationFeatures, RunningMoments, find_transform, statistics
 
-__all__ = ["EnvEpisodes", "flat_batch"]
+__all__ = ["EnvEpisodes", "EnvSetupError", "action_dim", "flat_batch"]
+
+
+class EnvSetupError(ValueError):
+    """The env cannot be trained on as it was given (an id Gymnasium does not know, discrete
+    actions, no time limit, ...): raised while the envs are built, before a run writes anything.
+
+    Attributes:
+        problem: what is wrong.
+        keyword, value: the ``train`` argument that fixes it and a value to give it (the
+            message then ends "pass keyword=value"), or None and "": the message is the problem.
+    """
+
+    def __init__(self, problem: str, keyword: str | None = None, value: str = "") -> None:
+        self.problem, self.keyword, self.value = problem, keyword, value
+        super().__init__(problem if keyword is None else f"{problem}: pass {keyword}={value}")
 
 
 def flat_batch(env: EnvBase) -> int:
     if len(env.batch_size) > 1:
-        raise ValueError(f"make_env() returned an env with batch size {tuple(env.batch_size)}; train takes an "
-                         "unbatched env or one batch dim of parallel copies, e.g. GymEnv(..., num_envs=n)")
+        raise EnvSetupError(f"make_env() returned an env with batch size {tuple(env.batch_size)}; train takes an "
+                            "unbatched env or one batch dim of parallel copies, e.g. GymEnv(..., num_envs=n)")
     return env.batch_size.numel()
+
+
+def action_dim(env: EnvBase) -> int:
+    """``d``: the action entries of one row of ``env``, read past its batch dims (the single
+    env's action space: a Box of shape ``()`` has 1, a vector env's copies are not actions).
+
+    >>> from torchrl.envs import PendulumEnv, SerialEnv
+    >>> action_dim(PendulumEnv()), action_dim(SerialEnv(3, PendulumEnv))
+    (1, 1)
+    """
+    return env.action_spec.shape[len(env.batch_size):].numel()
 
 
 def _action_bounds(env: EnvBase, dtype: torch.dtype) -> tuple[Tensor, Tensor] | None:
     spec = env.action_spec
     if isinstance(spec, Bounded):
-        d = spec.shape[-1]
+        d = action_dim(env)
         low, high = spec.space.low.reshape(-1, d)[0].to(dtype), spec.space.high.reshape(-1, d)[0].to(dtype)
         if torch.isfinite(low).all() and torch.isfinite(high).all():
             return low, high
     return None
+
+
+def _reset_every_row(env: EnvBase) -> TensorDict:
+    """A reset request for every row of ``env``: ``"_reset"``, True, of the done flags' shape.
+
+    A plain ``env.reset()`` of torchrl's wrapper of a Gymnasium vector env resets as the last
+    step's done flags say: after a pass that stopped with some rows done, it hands back that
+    step's observations (the pass before's) while Gymnasium has reset every copy, so the first
+    features of a pass would depend on the pass before, which no checkpoint holds. (Before its
+    first step the wrapper refuses the request: a fresh env takes a plain reset.)
+    """
+    done = env.full_done_spec["done"]
+    return TensorDict({"_reset": torch.ones(done.shape, dtype=torch.bool, device=done.device)},
+                      batch_size=env.batch_size, device=env.device)
 
 
 class EnvEpisodes:
@@ -68,6 +108,7 @@ class EnvEpisodes:
         self.moments = None if obs is None else RunningMoments(obs.obs_dim, (self.groups,))
         self.bounds = _action_bounds(rollout_env, dtype)
         self.passes = 0
+        self.stepped: set[int] = set()  # ids of the envs stepped in this process (the two may be one)
 
     def restart(self) -> None:
         """Forget the statistics and the pass count: a new algorithm starts as the first did."""
@@ -120,7 +161,8 @@ class EnvEpisodes:
             pass
         self.passes += 1
         keys = ["features", ("next", "reward"), ("next", "done")] + (list(obs.in_keys) if obs is not None else [])
-        td = env.reset()
+        td = env.reset(_reset_every_row(env) if id(env) in self.stepped else None)
+        self.stepped.add(id(env))
         ended = torch.arange(n, device=theta.device) >= real  # padded rows never hold the pass up
         buffers, trailing = {}, {}  # key -> (n, T, m) and its per-step shape: each step copied in
         action_shape, action_dtype = env.action_spec.shape, env.action_spec.dtype
