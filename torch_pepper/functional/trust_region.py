@@ -51,6 +51,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .pepper import feature_weights
+
 __all__ = [
     "lowrank_logdet",
     "pepper_entropy",
@@ -191,8 +193,6 @@ class EMMoments:
 
 def em_moments(a: Tensor, phi: Tensor, Q: Tensor) -> EMMoments:
     """:class:`EMMoments` of the samples ``a: (*B, N, d)``, ``phi: (*B, N, p)``, ``Q: (*B, N)``."""
-    from .pepper import feature_weights
-
     w, _ = feature_weights(Q, phi)
     wa, wphi = w.unsqueeze(-1) * a, w.unsqueeze(-1) * phi
     return EMMoments(Saa=wa.transpose(-1, -2) @ a, A=wa.transpose(-1, -2) @ phi, B=phi.transpose(-1, -2) @ wphi,
