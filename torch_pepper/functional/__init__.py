@@ -14,6 +14,8 @@ equation group, every public function re-exported here:
 - :mod:`.latent`: the automatic latent dimension's column operations;
 - :mod:`.trust_region`: the KL and entropy of PePPER's search distribution and the step
   control that bounds them (beyond the thesis);
+- :mod:`.step_size`: cumulative step-size adaptation of PePPER's exploration, with the null
+  distribution of its per-step mean update (beyond the thesis);
 - :mod:`.pi2`, :mod:`.pibb`, :mod:`.ars`: the peers' updates.
 
 Shapes: ``d`` action dims, ``p`` features, ``n`` latent dims, ``H`` rollouts, ``T`` steps,
@@ -28,7 +30,7 @@ carry ``Q = 0``: every sum below is weighted by ``Q``, so they drop out exactly.
 tensor([[6., 5., 3.]])
 """
 
-from . import ars, latent, pepper, pi2, pibb, power, reps, rewards, trust_region
+from . import ars, latent, pepper, pi2, pibb, power, reps, rewards, step_size, trust_region
 from .ars import ars_update
 from .latent import grow_latent_column, latent_column_variances, principal_axes, prune_latent_column
 from .pepper import (
@@ -64,6 +66,7 @@ from .power import (
     power_joint_update,
 )
 from .reps import reps_kl, reps_temperature, reps_weights
+from .step_size import csa_constants, csa_step, mean_step_null, symmetric_power, whitened_mean_step
 from .trust_region import (
     EMMoments,
     em_moments,
@@ -88,4 +91,4 @@ from .rewards import (
 
 #: every submodule's public functions (each module's own ``__all__`` is the one list)
 __all__ = [*rewards.__all__, *reps.__all__, *pepper.__all__, *power.__all__, *latent.__all__, *pibb.__all__,
-           *ars.__all__, *pi2.__all__, *trust_region.__all__]
+           *ars.__all__, *pi2.__all__, *trust_region.__all__, *step_size.__all__]

@@ -34,6 +34,13 @@ class PePPERLoss(_EMLoss):
     :attr:`~torch_pepper.PePPERPolicy.latent_adapter` prunes or grows a column after each
     update (``generator`` draws a regrown column's signs).
 
+    ``step_size="csa"`` (beyond the thesis; :mod:`torch_pepper.functional.step_size`):
+    CMA-ES's cumulative step-size adaptation on top of EM. The mean steps, whitened by their
+    distribution under random selection, accumulate in :attr:`step_path`; after each
+    update the exploration ``W W^T + D`` is scaled up where the path is longer than under
+    random selection (the steps go one way) and down where it is shorter (they cancel).
+    ``None`` (the default): EM alone.
+
     Step control (beyond the thesis; :mod:`torch_pepper.functional.trust_region`). With
     ``entropy_loss=gamma`` the new exploration ``W W^T + D`` loses at most ``gamma`` nats of
     entropy per parameter (it is scaled up where it would lose more). With ``kl_bound=epsilon``
@@ -78,10 +85,15 @@ class PePPERLoss(_EMLoss):
         exploration_centre: float = 0.0,
         kl_bound: float | None = None,
         entropy_loss: float | None = None,
+        step_size: str | None = None,
         generator: torch.Generator | None = None,
         **kwargs,
     ) -> None:
         super().__init__(policy, **kwargs)
+        if step_size not in (None, "csa"):
+            raise ValueError(f"step_size must be None or 'csa', got {step_size!r}")
+        self.step_size = step_size
+        self.step_path: Tensor | None = None  # (*B, d, p): CSA's evolution path, zeros before the first update
         for name, bound in (("kl_bound", kl_bound), ("entropy_loss", entropy_loss)):
             if bound is not None and (isinstance(bound, bool) or not (bound > 0 and math.isfinite(bound))):
                 raise ValueError(f"{name} must be a positive number (or None: no bound), got {bound!r}")
@@ -120,9 +132,14 @@ class PePPERLoss(_EMLoss):
         D = F.pepper_noise_update(
             S_rr, S_rz, S_zz, Q, W, isotropic=pol.isotropic, floor=self.variance_floor
         )  # (3.31) / (3.23)
+        path = None
+        if self.step_size == "csa":
+            W, D, path = self._adapted_scale(batch, M - M_old, W, D, W_old, D_old)
         M, W, D = self._bounded(batch, (M, W, D), (M_old, W_old, D_old))
-        self._check_update(M=M, W=W, D=D)
+        self._check_update(M=M, W=W, D=D, step_path=path)
         self._remember(batch, (M_e, W_old, D_old, centre))
+        if path is not None:
+            self.step_path = path
         pol.M.copy_(M)
         pol.W.copy_(W)
         pol.D.copy_(D)
@@ -132,6 +149,16 @@ class PePPERLoss(_EMLoss):
             pol.W.copy_(W)
             pol.D.copy_(D)
         return TensorDict(diagnostics, batch_size=pol.batch_shape)
+
+    def _adapted_scale(self, batch, dM: Tensor, W: Tensor, D: Tensor, W_old: Tensor, D_old: Tensor
+                       ) -> tuple[Tensor, Tensor, Tensor]:
+        """CSA: ``W, D`` scaled by the path's verdict on the mean step ``dM``, and the new path."""
+        V = F.mean_step_null(batch.phi, batch.Q, batch.rollout_weight.shape[-1])
+        Z = F.whitened_mean_step(dM, W_old, D_old, V)
+        path = torch.zeros_like(dM) if self.step_path is None else self.step_path.to(dM)
+        path, log_f = F.csa_step(path, Z, F.effective_sample_size(batch.rollout_weight))
+        f = torch.exp(log_f)
+        return W * f[..., None, None], (D * (f * f).unsqueeze(-1)).clamp_min(self.variance_floor), path
 
     def _bounded(self, batch, new: tuple[Tensor, Tensor, Tensor], old: tuple[Tensor, Tensor, Tensor]
                  ) -> tuple[Tensor, Tensor, Tensor]:

@@ -121,6 +121,9 @@ class SearchSettings:
             step's action ``a_t = Theta phi_t`` is a sample) or ``"parameter"`` (each rollout's
             recorded ``Theta_h``, its columns the samples: for features that differ between
             rollouts, such as observations), see :class:`~torch_pepper.PePPERLoss`.
+        step_size: ``pepper-adaptive``'s step-size rule on top of EM: ``"csa"`` (cumulative
+            step-size adaptation, its default) or None (EM alone, its behaviour before CSA),
+            see :class:`~torch_pepper.PePPERLoss`.
         credit: how REPS credits the steps of a rollout (``pepper-adaptive``):
             ``"episode"`` for tasks with dynamics, ``"features"`` for tasks whose step reward
             depends on that step's action alone (see :class:`~torch_pepper.PePPERLoss`).
@@ -142,6 +145,7 @@ class SearchSettings:
     weighting: str = "topk"
     epsilon: float = 1.0
     space: str = "action"
+    step_size: str | None = "csa"
     credit: str = "episode"
     mean0: Tensor | None = None
     seed: int = 0

@@ -36,11 +36,17 @@ class EMSearch(Search):
         return self.policy.M.detach()
 
     def state_dict(self) -> dict:
-        return {"policy": self.policy.state_dict(), "generator": self.generator.get_state()}
+        state = {"policy": self.policy.state_dict(), "generator": self.generator.get_state()}
+        path = getattr(self.loss, "step_path", None)
+        if path is not None:  # CSA's evolution path (PePPERLoss(step_size="csa"))
+            state["step_path"] = path.clone()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         self.policy.load_state_dict(state["policy"])
         self.generator.set_state(state["generator"])
+        if "step_path" in state:
+            self.loss.step_path = state["step_path"].clone()
 
 
 class PePPERSearch(EMSearch):

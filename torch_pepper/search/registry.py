@@ -26,8 +26,9 @@ __all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ALGORITHMS", "PI2_CREDITS", "
 
 #: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): the run's
 #: PePPER (its ``latent_dim``, diagonal noise) with REPS weighting of all rollouts under this
-#: KL bound (credited as the task says, :attr:`SearchSettings.credit`) and the exploration
-#: measured from halfway between the old and the new mean.
+#: KL bound (credited as the task says, :attr:`SearchSettings.credit`), the exploration
+#: measured from halfway between the old and the new mean, and cumulative step-size
+#: adaptation of the exploration (:attr:`SearchSettings.step_size`).
 ADAPTIVE_EPSILON = 1.0
 ADAPTIVE_CENTRE = 0.5
 
@@ -92,13 +93,14 @@ def _pepper(s: SearchSettings, *, noise: str) -> Search:
 
 
 def _pepper_adaptive(s: SearchSettings) -> Search:
-    """PePPER (diagonal) with REPS weighting (:data:`ADAPTIVE_EPSILON`, the task's credit) and
-    the exploration measured from :data:`ADAPTIVE_CENTRE`; ignores ``elites`` and
-    ``temperature``."""
+    """PePPER (diagonal) with REPS weighting (:data:`ADAPTIVE_EPSILON`, the task's credit), the
+    exploration measured from :data:`ADAPTIVE_CENTRE` and ``s.step_size`` (CSA by default);
+    ignores ``elites`` and ``temperature``."""
     g = _generator(s)
     policy = PePPERPolicy(latent_dim=s.latent_dim, noise="diagonal", generator=g, **_policy_kwargs(s))
     loss = PePPERLoss(policy, elites=None, weighting="reps", epsilon=ADAPTIVE_EPSILON, credit=s.credit,
-                      exploration_centre=ADAPTIVE_CENTRE, variance_floor=s.variance_floor, generator=g, space=s.space)
+                      exploration_centre=ADAPTIVE_CENTRE, step_size=s.step_size, variance_floor=s.variance_floor,
+                      generator=g, space=s.space)
     return _start(PePPERSearch(policy, loss, rollouts=s.rollouts, generator=g), s)
 
 

@@ -1,0 +1,111 @@
+"""Cumulative step-size adaptation (functional/step_size.py, PePPERLoss(step_size="csa")): the
+null distribution of the per-step mean update by Monte Carlo, its weighted-average special
+case, the path's verdicts, the loss's scaling, the checkpointed path, and the errors."""
+
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+import torch_pepper.functional as F
+from torch_pepper import PePPERLoss, PePPERPolicy
+from torch_pepper.search.em import PePPERSearch
+
+torch.set_num_threads(1)
+F64 = torch.float64
+
+
+def test_the_whitened_mean_step_is_standard_normal_under_random_selection():
+    # 4000 independent learners: per-step weights that differ between steps (so the mean
+    # update is no weighted average of Theta), drawn independently of the exploration
+    g = torch.Generator().manual_seed(0)
+    L, k, T, d, p, n = 4000, 5, 6, 2, 3, 1
+    phi = torch.rand(T, p, generator=g, dtype=F64) + 0.1
+    W = torch.randn(L, d, n, generator=g, dtype=F64)
+    D = torch.rand(L, d, generator=g, dtype=F64) + 0.2
+    S = W @ W.transpose(-1, -2) + torch.diag_embed(D)
+    E = torch.linalg.cholesky(S).unsqueeze(1) @ torch.randn(L, k, d, p, generator=g, dtype=F64)  # columns ~ N(0, S)
+    M0 = torch.randn(L, d, p, generator=g, dtype=F64)
+    theta = M0.unsqueeze(1) + E
+    a = torch.einsum("lkdp,tp->lktd", theta, phi).reshape(L, k * T, d)
+    Q = torch.rand(L, k * T, generator=g, dtype=F64) ** 3  # concentrated, step by step
+    phis = phi.expand(L, k, T, p).reshape(L, k * T, p)
+    dM = F.mean_update(a, phis, Q) - M0
+    Z = F.whitened_mean_step(dM, W, D, F.mean_step_null(phis, Q, k))
+    flat = Z.reshape(L, d * p)
+    assert flat.mean(0).abs().max() < 0.06  # 4000 draws: standard error 0.016
+    cov = flat.T @ flat / L
+    assert (cov - torch.eye(d * p, dtype=F64)).abs().max() < 0.1, cov
+    # CMA's null for a weighted average of Theta (V = 1 / mu_eff of the rollouts' total
+    # weights) does not fit the per-step update: its whitened steps are far from unit variance
+    q = Q.reshape(L, k, T).sum(-1)
+    mu_eff = F.effective_sample_size(q)
+    naive = (mu_eff.sqrt()[:, None, None] * (torch.linalg.inv(torch.linalg.cholesky(S)) @ dM)).reshape(L, -1)
+    assert ((naive.T @ naive / L).diagonal() - 1).abs().max() > 0.3
+
+
+def test_episode_weights_with_shared_features_give_cmas_one_over_mu_eff():
+    g = torch.Generator().manual_seed(1)
+    k, T, p = 6, 5, 3
+    phi = torch.rand(T, p, generator=g, dtype=F64).expand(k, T, p).reshape(k * T, p)
+    q = torch.rand(k, generator=g, dtype=F64)
+    Q = (q.unsqueeze(-1) * torch.rand(T, generator=g, dtype=F64)).reshape(k * T)  # q_h times one step profile
+    V = F.mean_step_null(phi, Q, k)
+    assert torch.allclose(V, (q * q).sum() / q.sum() ** 2 * torch.eye(p, dtype=F64), atol=1e-10)
+
+
+def test_the_path_widens_for_steps_that_agree_and_narrows_for_steps_that_cancel():
+    mu = torch.tensor([5.0], dtype=F64)
+    same, alternating = torch.zeros(1, 3, 2, dtype=F64), torch.zeros(1, 3, 2, dtype=F64)
+    step = torch.full((1, 3, 2), 1.5, dtype=F64)  # |Z| = 3.7, above E|N(0, I_6)| = 2.35
+    for i in range(10):
+        same, up = F.csa_step(same, step, mu)
+        alternating, down = F.csa_step(alternating, step if i % 2 == 0 else -step, mu)
+    assert up > 0.5 and down < -0.04  # measured 0.59 and -0.053 after 10 steps
+    c, damping = F.csa_constants(6, mu)
+    assert torch.allclose(c, torch.tensor([7 / 16], dtype=F64))
+
+
+def batch(g, B, H=8, T=5, d=3, p=2):
+    phi = torch.rand(B, H, T, p, generator=g, dtype=F64)
+    return TensorDict({"features": phi, "action": torch.randn(B, H, T, d, generator=g, dtype=F64),
+                       ("next", "reward"): torch.randn(B, H, T, 1, generator=g, dtype=F64)}, batch_size=[B, H, T])
+
+
+def test_the_loss_scales_the_plain_update_and_checkpoints_its_path():
+    g = torch.Generator().manual_seed(2)
+    pol = PePPERPolicy(action_dim=3, feature_dim=2, latent_dim=2, batch_shape=(4,), dtype=F64, generator=g)
+    state = {k: v.clone() for k, v in pol.state_dict().items()}
+    td = batch(g, 4)
+    kw = dict(weighting="reps", credit="features", exploration_centre=0.5, variance_floor=1e-12)
+    PePPERLoss(pol, **kw).em_step(td)
+    plain = (pol.M.detach().clone(), pol.W.detach().clone(), pol.D.detach().clone())
+    pol.load_state_dict(state)
+    loss = PePPERLoss(pol, step_size="csa", **kw)
+    loss.em_step(td)
+    assert torch.equal(pol.M.detach(), plain[0])  # the mean is EM's
+    f = pol.W.detach() / plain[1]  # one factor per learner, W by f and D by f^2
+    assert torch.allclose(f, f[:, :1, :1].expand_as(f), rtol=1e-12)
+    assert torch.allclose(pol.D.detach() / plain[2], (f[:, 0, :1] ** 2).expand(4, 3), rtol=1e-12)
+    assert not torch.allclose(f, torch.ones_like(f))
+    assert loss.step_path.shape == (4, 3, 2)
+    # the path travels with the search's checkpoint: a restored search repeats the next update
+    search = PePPERSearch(pol, loss, rollouts=8, generator=torch.Generator().manual_seed(3))
+    saved = copy.deepcopy(search.state_dict())  # a checkpoint is a copy (the runner saves it to disk)
+    td2 = batch(g, 4)
+    search.tell(td2)
+    after = [x.detach().clone() for x in (pol.M, pol.W, pol.D)]
+    fresh = PePPERPolicy(action_dim=3, feature_dim=2, latent_dim=2, batch_shape=(4,), dtype=F64)
+    restored = PePPERSearch(fresh, PePPERLoss(fresh, step_size="csa", **kw), rollouts=8,
+                            generator=torch.Generator())
+    restored.load_state_dict(saved)
+    restored.tell(td2)
+    for x, y in zip(after, (fresh.M, fresh.W, fresh.D)):
+        assert torch.equal(x, y.detach())
+
+
+def test_errors():
+    pol = PePPERPolicy(action_dim=2, feature_dim=1, latent_dim=1)
+    with pytest.raises(ValueError, match="step_size must be None or 'csa'"):
+        PePPERLoss(pol, step_size="cma")

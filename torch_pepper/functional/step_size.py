@@ -1,0 +1,123 @@
+"""Cumulative step-size adaptation (CSA) for PePPER's exploration (beyond the thesis).
+
+CMA-ES's rule (Hansen 2016, "The CMA Evolution Strategy: A Tutorial", Sec. 4.2): accumulate
+the whitened mean steps in an evolution path; a path longer than under random selection
+means the steps go the same way (explore wider), a shorter one that they cancel (narrower).
+The rule needs the distribution of the mean step under random selection, its *null*:
+
+PePPER's mean update (3.16) is not a weighted average of the rollouts' ``Theta``; it is the
+weighted least-squares fit ``M' = A B^-1``. But every action is ``a_t = Theta_h phi_t``, so
+``A = sum_h Theta_h B_h`` with ``B_h = sum_t w_ht phi_t phi_t^T`` (rollout ``h``'s share of
+``B``), and ``M' - M = sum_h E_h B_h B^-1``. With the exploration ``E_h`` (columns i.i.d.
+``N(0, S)``, ``S = W W^T + D``) independent of the weights, ``vec(M' - M) ~ N(0, V (x) S)``,
+``V = B^-1 (sum_h B_h B_h) B^-1`` (:func:`mean_step_null`), so
+``Z = S^-1/2 (M' - M) V^-1/2`` has i.i.d. standard normal entries (:func:`whitened_mean_step`).
+For a weighted average (PoWER-style episode weights with shared features) ``V`` is
+``sum_h q_h^2 / (sum_h q_h)^2 I``, CMA's ``1 / mu_eff``. In parameter space the samples are
+the columns of ``Theta`` and the same formula holds.
+
+The path and the factor (:func:`csa_step`), in ``m = d p`` dimensions with ``mu_eff`` the
+rollouts' effective number: ``c = (mu_eff + 2) / (m + mu_eff + 5)``,
+``damping = 1 + 2 max(0, sqrt((mu_eff - 1) / (m + 1)) - 1) + c``,
+``path' = (1 - c) path + sqrt(c (2 - c)) Z``, and the exploration's standard deviation is
+multiplied by ``exp(c / damping (|path'| / E|N(0, I_m)| - 1))``, i.e. ``W`` by that factor
+and ``D`` by its square. PePPER's EM keeps setting the exploration's shape and its own
+scale; CSA multiplies the scale. In many dimensions (the arm: ``m = 494``) ``c`` is small
+and EM dominates; in few (Bukin ``m = 2``, a pendulum's gains) CSA reacts within a few
+iterations, against EM's shrinking after concentrated weights.
+
+Shapes: ``d`` action dims, ``p`` features, ``n`` latent dims, ``k`` kept rollouts, ``N``
+samples (``k`` rollouts' steps, or their ``Theta`` columns, flattened rollout by rollout).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .pepper import feature_weights
+
+__all__ = ["symmetric_power", "mean_step_null", "whitened_mean_step", "csa_constants", "csa_step"]
+
+#: Eigenvalues below this share of the largest are raised to it in :func:`symmetric_power`:
+#: a direction the null barely moves in (collinear features) is not amplified without bound.
+RELATIVE_EIGENVALUE_FLOOR = 1e-8
+
+
+def symmetric_power(X: Tensor, power: float) -> Tensor:
+    """``X^power`` of symmetric PSD ``X: (*B, m, m)`` through its eigendecomposition, in float64,
+    eigenvalues floored at :data:`RELATIVE_EIGENVALUE_FLOOR` times the largest.
+
+    >>> symmetric_power(torch.tensor([[4.0, 0.0], [0.0, 9.0]]), -0.5)
+    tensor([[0.5000, 0.0000],
+            [0.0000, 0.3333]], dtype=torch.float64)
+    """
+    X = X.double()
+    lam, V = torch.linalg.eigh(0.5 * (X + X.transpose(-1, -2)))
+    lam = lam.clamp_min(RELATIVE_EIGENVALUE_FLOOR * lam.amax(-1, keepdim=True).clamp_min(torch.finfo(X.dtype).tiny))
+    return (V * lam.pow(power).unsqueeze(-2)) @ V.transpose(-1, -2)
+
+
+def mean_step_null(phi: Tensor, Q: Tensor, rollouts: int) -> Tensor:
+    """``V = B^-1 (sum_h B_h B_h) B^-1`` ``(*B, p, p)``, float64: the mean step's covariance
+    across feature columns under random selection (see the module's text).
+
+    Args:
+        phi: ``(*B, N, p)``; Q: ``(*B, N)``, ``N = rollouts x`` samples per rollout, grouped by
+            rollout (as the losses flatten them).
+    """
+    w, _ = feature_weights(Q, phi)
+    phi, w = phi.double(), w.double()
+    per = phi.unflatten(-2, (rollouts, -1))  # (*B, k, T, p)
+    Bh = per.transpose(-1, -2) @ (w.unflatten(-1, (rollouts, -1)).unsqueeze(-1) * per)  # (*B, k, p, p)
+    Binv = symmetric_power(Bh.sum(-3), -1.0)
+    return Binv @ (Bh @ Bh).sum(-3) @ Binv
+
+
+def whitened_mean_step(dM: Tensor, W: Tensor, D: Tensor, V: Tensor) -> Tensor:
+    """``Z = S^-1/2 dM V^-1/2`` ``(*B, d, p)`` (in ``dM``'s dtype), ``S = W W^T + D``: standard
+    normal entries when ``dM`` is a mean step under random selection.
+
+    Args:
+        dM: ``(*B, d, p)``; W: ``(*B, d, n)``; D: ``(*B, d)`` or ``(*B, 1)``; V: ``(*B, p, p)``
+            from :func:`mean_step_null`.
+    """
+    S = W.double() @ W.double().transpose(-1, -2) + torch.diag_embed(D.double().expand(W.shape[:-1]))
+    return (symmetric_power(S, -0.5) @ dM.double() @ symmetric_power(V, -0.5)).to(dM.dtype)
+
+
+def csa_constants(dims: int, mu_eff: Tensor) -> tuple[Tensor, Tensor]:
+    """CMA-ES's default cumulation ``c`` and damping for ``dims`` dimensions and the effective
+    number ``mu_eff`` ``(*B,)`` of the weighted rollouts (Hansen 2016, Table 1) -> ``(*B,)`` each.
+
+    >>> c, damping = csa_constants(10, torch.tensor([3.0]))
+    >>> round(float(c), 4), round(float(damping), 4)
+    (0.2778, 1.2778)
+    """
+    c = (mu_eff + 2) / (dims + mu_eff + 5)
+    damping = 1 + 2 * torch.clamp(torch.sqrt(((mu_eff - 1) / (dims + 1)).clamp_min(0)) - 1, min=0) + c
+    return c, damping
+
+
+def csa_step(path: Tensor, Z: Tensor, mu_eff: Tensor) -> tuple[Tensor, Tensor]:
+    """One cumulation of the path and the log-factor of the exploration's standard deviation.
+
+    Args:
+        path: ``(*B, d, p)`` (zeros at the start); Z: ``(*B, d, p)`` from
+            :func:`whitened_mean_step`; mu_eff: ``(*B,)``.
+
+    Returns:
+        the new path ``(*B, d, p)`` and ``log f`` ``(*B,)``: multiply ``W`` by ``f``, ``D`` by ``f^2``.
+
+    >>> path, log_f = csa_step(torch.zeros(1, 4, 1), torch.ones(1, 4, 1), torch.tensor([3.0]))
+    >>> round(float(log_f), 4)  # |path| = sqrt(c (2 - c)) 2, below E|N(0, I_4)|: narrower
+    -0.0401
+    """
+    dims = path.shape[-2] * path.shape[-1]
+    c, damping = csa_constants(dims, mu_eff.to(path.dtype))
+    cb = c[..., None, None]
+    path = (1 - cb) * path + torch.sqrt(cb * (2 - cb)) * Z
+    chi = math.sqrt(dims) * (1 - 1 / (4 * dims) + 1 / (21 * dims * dims))  # E|N(0, I)|
+    return path, (c / damping) * (path.flatten(-2).norm(dim=-1) / chi - 1)
