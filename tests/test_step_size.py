@@ -109,3 +109,5 @@ def test_errors():
     pol = PePPERPolicy(action_dim=2, feature_dim=1, latent_dim=1)
     with pytest.raises(ValueError, match="step_size must be None or 'csa'"):
         PePPERLoss(pol, step_size="cma")
+    with pytest.raises(ValueError, match="choose one step control"):
+        PePPERLoss(pol, step_size="csa", kl_bound=1.0)

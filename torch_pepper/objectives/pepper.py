@@ -92,6 +92,9 @@ class PePPERLoss(_EMLoss):
         super().__init__(policy, **kwargs)
         if step_size not in (None, "csa"):
             raise ValueError(f"step_size must be None or 'csa', got {step_size!r}")
+        if step_size is not None and (kl_bound is not None or entropy_loss is not None):
+            raise ValueError("step_size='csa' rescales the exploration after the update, which would void kl_bound "
+                             "and entropy_loss: choose one step control (step_size=None with the bounds)")
         self.step_size = step_size
         self.step_path: Tensor | None = None  # (*B, d, p): CSA's evolution path, zeros before the first update
         for name, bound in (("kl_bound", kl_bound), ("entropy_loss", entropy_loss)):
