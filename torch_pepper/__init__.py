@@ -20,6 +20,7 @@ _EXPORTS = {
     "PePPERLoss": ".objectives",
     "PoWERLoss": ".objectives",
     "train": ".training",
+    "load_policy": ".saved",
     "split_episodes": ".episodes",
 }
 

@@ -79,7 +79,8 @@ class _EnvState(IterationHook):
 
     def __call__(self, algo, iteration, search, td) -> None:
         moments = self.episodes.moments
-        loc, scale = statistics(moments) if moments is not None else (None, None)
+        # copies: the moments are updated in place by the evaluation that follows
+        loc, scale = (x.clone() for x in statistics(moments)) if moments is not None else (None, None)
         self.policies[algo] = {"iteration": iteration, "mean": search.mean.detach().cpu().clone(),
                                "loc": loc, "scale": scale}
 
@@ -194,7 +195,8 @@ def train(
             default (REPS: all; top-k: half; CMA-ES: pycma's ``popsize // 2``).
         out: folder of ``results.json``, ``checkpoint.pt`` and ``policies.pt`` (each
             algorithm's final mean policies ``(trials, d, p)`` with their observation
-            statistics); None: nothing is kept on disk.
+            statistics and feature layout: :func:`torch_pepper.load_policy` makes an actor
+            of one); None: nothing is kept on disk.
         max_steps: ``T``; default the env's own time limit (a ``StepCounter`` or a Gymnasium
             ``max_episode_steps``). Episodes end at ``T`` or earlier, when the env says done.
         num_features, observation_keys: of the feature transforms
@@ -267,10 +269,9 @@ def train(
         p = rollout_env.observation_spec["features"].shape[-1]
         episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=trials, seed=seed)
         obs = episodes.observation["rollout"]
+        time = find_transform(rollout_env, TimeFeatures)
         if init_variance is None:
-            time = find_transform(rollout_env, TimeFeatures)
-            phi_square = _mean_square_norm(time, obs)
-            init_variance = default_init_variance(phi_square, episodes.bounds)
+            init_variance = default_init_variance(_mean_square_norm(time, obs), episodes.bounds)
         latent_dim = math.ceil(d / 2) if latent_dim is None else latent_dim
         cfg = RunConfig(
             algos=algos, trials=trials, iterations=iterations, rollouts=rollouts, elites=elites, latent_dim=latent_dim,
@@ -290,8 +291,12 @@ def train(
             with locked_folder(folder):  # policies.pt too
                 results = run_task(task, cfg, folder, progress=progress, logger=logger, resume=resume)
                 if out is not None:
-                    policies = {a: dict(v, features=features, max_steps=T, env=env_name)
-                                for a, v in hook.policies.items()}
+                    layout = dict(features=features, max_steps=T, env=env_name,
+                                  num_features=None if time is None else time.num_features,
+                                  observation_keys=None if obs is None else list(obs.in_keys),
+                                  action_shape=tuple(action_spec.shape[len(env.batch_size):]),
+                                  action_dtype=action_spec.dtype, bounds=episodes.bounds)
+                    policies = {a: dict(v, **layout) for a, v in hook.policies.items()}
                     atomic_save(lambda path: torch.save(policies, path), folder / "policies.pt")
         return results
     finally:

@@ -29,7 +29,7 @@ from ..features import GaussianTimeFeatures
 from ..names import FEATURE_KINDS
 
 __all__ = ["FEATURE_KINDS", "ObservationFeatures", "RunningMoments", "TimeFeatures", "feature_transform",
-           "find_transform", "with_features"]
+           "find_transform", "flat_observations", "observation_features", "with_features"]
 
 FEATURES_KEY = "features"
 
@@ -216,22 +216,14 @@ class ObservationFeatures(Transform):
 
     def observations(self, td: TensorDictBase) -> Tensor:
         """The flattened, concatenated raw observations of ``td`` (``[*S]``) -> ``(*S, o)``."""
-        parts = [td.get(k).reshape(*td.batch_size, -1) for k in self.in_keys]
-        return parts[0] if len(parts) == 1 else torch.cat(parts, -1)
-
-    def normalise(self, obs: Tensor) -> Tensor:
-        """``(obs - loc) / scale``, clipped if asked: ``(*S, o)`` -> ``(*S, o)``."""
-        z = (obs - self.loc.to(obs.dtype)) / self.scale.to(obs.dtype)
-        return z if self.clip is None else z.clamp(-self.clip, self.clip)
+        return flat_observations(td, self.in_keys)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self.moments is None:  # the first reset can come before the specs were asked for
             self._setup(self.parent.observation_spec)
         obs = self.observations(next_tensordict)
-        z = self.normalise(obs)
-        if self.bias:
-            z = torch.cat([z, torch.ones_like(z[..., :1])], -1)
-        next_tensordict.set(self.out_keys[0], z)
+        next_tensordict.set(self.out_keys[0], observation_features(obs, self.loc, self.scale, bias=self.bias,
+                                                                   clip=self.clip))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -262,6 +254,25 @@ class ObservationFeatures(Transform):
         self.moments.update(obs, None if mask is None else mask.reshape(-1))
         loc, scale = statistics(self.moments)
         self.set_statistics(loc.to(self.loc.dtype), scale.to(self.loc.dtype))
+
+
+def flat_observations(td: TensorDictBase, keys: Sequence[NestedKey]) -> Tensor:
+    """The entries ``keys`` of ``td`` (``[*S]``), flattened and concatenated -> ``(*S, o)``."""
+    parts = [td.get(k).reshape(*td.batch_size, -1) for k in keys]
+    return parts[0] if len(parts) == 1 else torch.cat(parts, -1)
+
+
+def observation_features(obs: Tensor, loc: Tensor, scale: Tensor, *, bias: bool = True,
+                         clip: float | None = None) -> Tensor:
+    """``[clip((obs - loc) / scale), 1]`` in ``obs``'s dtype: ``obs`` ``(*S, o)``, ``loc`` and
+    ``scale`` ``(o,)`` or ``(*S, o)`` -> ``(*S, o + bias)``.
+
+    >>> observation_features(torch.tensor([3.0]), torch.tensor([1.0]), torch.tensor([2.0])).tolist()
+    [1.0, 1.0]
+    """
+    z = (obs - loc.to(obs.dtype)) / scale.to(obs.dtype)
+    z = z if clip is None else z.clamp(-clip, clip)
+    return torch.cat([z, torch.ones_like(z[..., :1])], -1) if bias else z
 
 
 def statistics(moments: RunningMoments, floor: float = 1e-8) -> tuple[Tensor, Tensor]:
