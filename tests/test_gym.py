@@ -70,26 +70,51 @@ def test_gym_command_writes_results_curves_and_policies(tmp_path, capsys):
 def test_gym_mistakes_end_in_one_line(tmp_path, capsys):
     assert main(["gym", "--out", str(tmp_path / "x")]) == 2
     assert "needs ENV_ID" in capsys.readouterr().err
+    assert main(["play", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"torch-pepper: {tmp_path} holds no saved policy") and err.count("\n") == 1, err
     assert main(["gym", "Pendulum-v1", "--features", "pixels", "--out", str(tmp_path / "z")]) == 2
     assert "expected one of time, observation" in capsys.readouterr().err
 
 
-def test_mujoco_env_features_leave_out_the_info_entries_and_frames_render(tmp_path):
+def test_mujoco_env_features_leave_out_the_info_entries(tmp_path):
     pytest.importorskip("mujoco")
     from torchrl.envs.utils import check_env_specs
 
     from torch_pepper.envs import GymFactory, with_features
-    from torch_pepper.tasks.gym import draw_frames
 
     env = with_features(GymFactory("InvertedPendulum-v5")(num_envs=3), "observation", max_steps=20)
     check_env_specs(env)
     assert "reward_survive" in env.observation_spec.keys()  # Gymnasium's info entry, beside the state
     assert env.observation_spec["features"].shape == (3, 4 + 1)  # the 4 state dims and the constant
     env.close()
-    policy = {"mean": torch.zeros(1, 1, 5), "loc": None, "scale": None, "features": "observation", "max_steps": 20}
-    path = draw_frames("InvertedPendulum-v5", policy, {"final": {"return": [0.0]}}, tmp_path / "frames.png",
-                       title="zero policy", frames=4)
-    assert path.stat().st_size > 0
+
+
+def test_frames_and_play_replay_the_best_trials_final_episode(tmp_path, capsys):
+    pytest.importorskip("mujoco")
+    from PIL import Image
+
+    from torch_pepper import load_policy
+    from torch_pepper.play import play_episodes
+    from torch_pepper.tasks.gym import draw_frames
+
+    out = tmp_path / "pendulum"
+    assert main(["gym", "InvertedPendulum-v5", "--algos", "pepper", *TINY, "--out", str(out)]) == 0
+    final = json.loads((out / "results.json").read_text())["algorithms"]["pepper"]["final"]
+    actor = load_policy(out)
+    best, length = final["return"][actor.trial], int(final["length"][actor.trial])
+    assert best == max(final["return"])
+    (episode,) = play_episodes(actor.env, actor, episodes=1, seed=actor.seed, frames_at={0, 3})
+    assert episode.total == best and sorted(episode.frames) == [0, 3] and episode.frames[0].shape[-1] == 3
+    draw_frames(actor, tmp_path / "frames.png", title="InvertedPendulum-v5: pepper", frames=4)
+    assert Image.open(tmp_path / "frames.png").size[0] > 4 * 300  # four frames side by side
+    capsys.readouterr()
+    assert main(["play", str(out), "--episodes", "2", "--render"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == f"episode 1 (seed {actor.seed}): return {best:.6g} over {length} steps", lines
+    assert lines[1].startswith(f"episode 2 (seed {actor.seed + 1}): return ")
+    assert lines[2].startswith("mean return over 2 episodes: ") and lines[3] == f"frames in {out / 'play.gif'}"
+    assert Image.open(out / "play.gif").n_frames > length  # every step of both episodes
 
 
 def test_a_zero_dimensional_action_is_one_action_dim(tmp_path, scalar_env):

@@ -37,7 +37,8 @@ def test_the_loaded_actor_plays_the_runs_final_return(pendulum_runs, features, a
     env = pendulum()
     # the run seeds every pass with seed + passes: one evaluation before the first update,
     # then a rollout pass and an evaluation per iteration
-    env.set_seed(SEED + 2 * ITERATIONS)
+    assert actor.seed == SEED + 2 * ITERATIONS and actor.max_steps == T and actor.env == "Pendulum-v1"
+    env.set_seed(actor.seed)
     td = env.rollout(T, actor)
     recorded = res["algorithms"][algorithm]["final"]["return"][0]
     assert td.shape == (T,) and float(td["next", "reward"].double().sum()) == pytest.approx(recorded, rel=1e-12)
@@ -45,7 +46,7 @@ def test_the_loaded_actor_plays_the_runs_final_return(pendulum_runs, features, a
     if "observation" in features:
         actor.loc.zero_()
         actor.scale.fill_(1.0)
-        env.set_seed(SEED + 2 * ITERATIONS)
+        env.set_seed(actor.seed)
         assert float(env.rollout(T, actor)["next", "reward"].double().sum()) != pytest.approx(recorded, rel=1e-3)
 
 

@@ -1,5 +1,5 @@
-"""``torch-pepper arm|nao|bukin [options]`` and ``torch-pepper gym ENV_ID [options]`` (also
-``python -m torch_pepper``).
+"""``torch-pepper arm|nao|bukin [options]``, ``torch-pepper gym ENV_ID [options]`` and
+``torch-pepper play DIR [options]`` (also ``python -m torch_pepper``).
 
 The commands and their defaults are the task registry, :data:`torch_pepper.tasks.TASKS`
 (the thesis's setups). The arguments are checked before anything heavy is imported: torch
@@ -138,10 +138,63 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="PePPER policy search (K. S. Luck 2014) with PoWER and CMA-ES "
                      "baselines on the thesis's experiments.")
     parser.add_argument("--version", action=_Version)
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join(TASKS) + "}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join([*TASKS, PLAY]) + "}")
     for spec in TASKS.values():
         _add_task(sub, spec)
+    _add_play(sub)
     return parser
+
+
+#: The command that plays a saved run's policy.
+PLAY = "play"
+
+#: ``play --render``: the most frames of an episode in the GIF (every k-th step beyond).
+GIF_FRAMES = 250
+
+
+def _add_play(sub) -> None:
+    text = "evaluate or render the saved mean policy of a gym run (its policies.pt)"
+    p = sub.add_parser(PLAY, help=text, description=text + "; episode i is seeded S + i.")
+    p.add_argument("folder", type=Path, metavar="DIR", help="the run's folder (its --out)")
+    p.add_argument("--algorithm", metavar="A", help="which of the run's algorithms (default: its first)")
+    p.add_argument("--trial", type=whole_number(0), metavar="N", help="which trial's policy (default: the best)")
+    p.add_argument("--episodes", type=whole_number(1), default=1, metavar="N", help="episodes to play (default: 1)")
+    p.add_argument("--seed", type=whole_number(0), metavar="S",
+                   help="seed of the first episode (default: that of the run's final evaluation of the policy)")
+    p.add_argument("--render", action="store_true",
+                   help="also write the episodes' frames as an animated GIF, DIR/play.gif (DIR/play_A.gif with "
+                   "--algorithm A; MuJoCo renders offscreen)")
+
+
+def _play(args) -> int:
+    """``torch-pepper play``: one line per episode and the mean return (exit 0), or one line on
+    stderr (exit 2: no saved policy, an unknown algorithm or trial, an env Gymnasium cannot make)."""
+    import torch
+
+    from .envs.rollouts import EnvSetupError
+    from .play import play_episodes, save_video
+    from .saved import load_policy
+
+    torch.set_num_threads(1)
+    try:
+        actor = load_policy(args.folder, args.algorithm, trial=args.trial)
+        seed = actor.seed if args.seed is None else args.seed
+        # a GIF of at most GIF_FRAMES frames per episode
+        every = math.ceil(actor.max_steps / GIF_FRAMES)
+        played = play_episodes(actor.env, actor, episodes=args.episodes, seed=seed,
+                               frames_at=range(0, actor.max_steps, every) if args.render else None)
+    except (ValueError, EnvSetupError) as exc:
+        print(f"{PROG}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    for i, e in enumerate(played):
+        print(f"episode {i + 1} (seed {e.seed}): return {e.total:.6g} over {e.length} steps")
+    print(f"mean return over {len(played)} episode{'s' * (len(played) > 1)}: "
+          f"{sum(e.total for e in played) / len(played):.6g}")
+    if args.render:
+        name = "play.gif" if args.algorithm is None else f"play_{args.algorithm}.gif"
+        path = save_video(args.folder / name, [f for e in played for f in e.frames.values()], played[0].fps / every)
+        print(f"frames in {path}")
+    return 0
 
 
 def _check_algos(text: str) -> list[str]:
@@ -204,9 +257,8 @@ def _resumed_config(args, spec: TaskSpec, given: set[str]) -> dict:
     return config
 
 
-def _prepare(argv: list[str] | None):
-    """Parse and check everything that needs no torch; returns (args, spec, config)."""
-    args = build_parser().parse_args(argv)
+def _prepare(args):
+    """Check everything of a task's parsed command line that needs no torch; returns (args, spec, config)."""
     spec = TASKS[args.command]
     given = {k for k, v in vars(args).items() if v is not None and k not in ("command", "no_progress")}
     for key, value in {**COMMON_DEFAULTS, **spec.defaults}.items():
@@ -262,7 +314,10 @@ def main(argv: list[str] | None = None) -> int:
     """Run a command; returns the exit code (0 done, 2 bad command line, 1 failed run)."""
     started = time.time()
     try:
-        args, spec, config = _prepare(argv)
+        args = build_parser().parse_args(argv)
+        if args.command == PLAY:
+            return _play(args)
+        args, spec, config = _prepare(args)
         _check_device(config["device"])
     except SystemExit as exc:  # --help, --version
         return int(exc.code or 0)

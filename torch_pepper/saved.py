@@ -33,7 +33,7 @@ STEP_KEY = "policy_step"
 
 #: The entries of a ``policies.pt`` policy that :class:`MeanPolicyActor` is built from.
 _LAYOUT = ("mean", "features", "max_steps", "num_features", "observation_keys", "loc", "scale", "action_shape",
-           "action_dtype", "bounds")
+           "action_dtype", "bounds", "env", "final_seed")
 
 
 class MeanPolicyActor(TensorDictModuleBase):
@@ -53,6 +53,12 @@ class MeanPolicyActor(TensorDictModuleBase):
         action_shape: one env row's action shape (``()`` for a scalar action, ``(d,)`` usually).
         action_dtype: the env's action dtype.
         bounds: ``(low, high)``, each ``(d,)``, or None for unbounded actions.
+        env: the name of the env the run used (its Gymnasium id, or its class name).
+        seed: the seed of the run's final evaluation episode of this policy (None: unknown).
+        trial: which of the run's trials the policy is (None: unknown).
+
+    Attributes ``max_steps`` (``T``, the run's episode length), ``env``, ``seed`` and ``trial``
+    keep those arguments.
 
     ``forward(td)``: ``td`` ``[*S]`` with the observation entries -> ``td`` with ``"action"``
     ``(*S, *action_shape)`` (and :data:`STEP_KEY` ``(*S, 1)`` with time features).
@@ -61,9 +67,10 @@ class MeanPolicyActor(TensorDictModuleBase):
     def __init__(self, theta: Tensor, *, features: str, max_steps: int | None, num_features: int | None,
                  observation_keys: Sequence[NestedKey], loc: Tensor | None, scale: Tensor | None,
                  action_shape: Sequence[int], action_dtype: torch.dtype,
-                 bounds: tuple[Tensor, Tensor] | None) -> None:
+                 bounds: tuple[Tensor, Tensor] | None, env: str | None = None, seed: int | None = None,
+                 trial: int | None = None) -> None:
         super().__init__()
-        self.features = features
+        self.features, self.max_steps, self.env, self.seed, self.trial = features, max_steps, env, seed, trial
         self.time = TimeFeatures(max_steps, num_features).basis if "time" in features else None
         self.observation_keys = list(observation_keys) if "observation" in features else []
         self.in_keys = self.observation_keys + ([STEP_KEY] if self.time is not None else [])
@@ -114,7 +121,10 @@ def load_policy(path: str | Path, algorithm: str | None = None, *, trial: int | 
         trial: which trial's policy; None: the one with the best final return (``results.json``).
 
     Returns:
-        a :class:`MeanPolicyActor` for ``env.rollout(T, actor)`` on the env the run used.
+        a :class:`MeanPolicyActor` for ``env.rollout(T, actor)`` on the env the run used; its
+        ``seed`` is the one its final evaluation episode had (``final_seed + trial``: the
+        run seeds each pass, and Gymnasium's vector env its copy ``b`` with the pass's seed
+        plus ``b``), so that a one-copy ``GymFactory`` env seeded with it replays that episode.
 
     Raises:
         ValueError: no ``policies.pt`` at ``path``, one written before the policies kept their
@@ -150,4 +160,5 @@ def load_policy(path: str | Path, algorithm: str | None = None, *, trial: int | 
         entry["mean"][trial], features=entry["features"], max_steps=entry["max_steps"],
         num_features=entry["num_features"], observation_keys=entry["observation_keys"] or (),
         loc=per_trial(entry["loc"]), scale=per_trial(entry["scale"]), action_shape=entry["action_shape"],
-        action_dtype=entry["action_dtype"], bounds=entry["bounds"])
+        action_dtype=entry["action_dtype"], bounds=entry["bounds"], env=entry["env"],
+        seed=entry["final_seed"] + trial, trial=trial)

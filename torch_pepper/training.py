@@ -82,7 +82,7 @@ class _EnvState(IterationHook):
         # copies: the moments are updated in place by the evaluation that follows
         loc, scale = (x.clone() for x in statistics(moments)) if moments is not None else (None, None)
         self.policies[algo] = {"iteration": iteration, "mean": search.mean.detach().cpu().clone(),
-                               "loc": loc, "scale": scale}
+                               "loc": loc, "scale": scale, "final_seed": self.episodes.next_seed}
 
     def state_dict(self) -> dict:
         return {"episodes": self.episodes.state_dict(), "policies": self.policies}

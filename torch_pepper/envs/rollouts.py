@@ -116,6 +116,11 @@ class EnvEpisodes:
         if self.moments is not None:
             self.moments = RunningMoments(self.moments.mean.shape[-1], (self.groups,))
 
+    @property
+    def next_seed(self) -> int:
+        """The seed of the next pass."""
+        return self.seed + self.passes
+
     def state_dict(self) -> dict:
         return {"passes": self.passes, "moments": None if self.moments is None else self.moments.state_dict()}
 
@@ -156,7 +161,7 @@ class EnvEpisodes:
             shape = (*env.batch_size, obs.obs_dim)
             obs.set_statistics(loc[learner].reshape(shape), scale[learner].reshape(shape))
         try:
-            env.set_seed(self.seed + self.passes)
+            env.set_seed(self.next_seed)
         except NotImplementedError:  # an env without seeding: its own randomness decides
             pass
         self.passes += 1

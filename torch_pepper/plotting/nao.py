@@ -24,8 +24,9 @@ FIGURE_TRIALS = 4
 
 
 def save_pose_grid(path, images: Sequence, titles: Sequence[str] | None = None, ncols: int | None = None,
-                   dpi: int = 120) -> Path:
-    """Save ``images`` (each ``(H, W, 3)`` uint8, all one size) as a titled grid PNG (atomically)."""
+                   dpi: int = 120, suptitle: str | None = None) -> Path:
+    """Save ``images`` (each ``(H, W, 3)`` uint8, all one size) as a titled grid PNG (atomically),
+    with ``suptitle`` above it if given."""
     n = len(images)
     if n == 0:
         raise ValueError("save_pose_grid needs at least one image")
@@ -41,6 +42,8 @@ def save_pose_grid(path, images: Sequence, titles: Sequence[str] | None = None, 
             ax.imshow(images[i])
             if titles is not None and i < len(titles):
                 ax.set_title(str(titles[i]), fontsize=8)
+    if suptitle is not None:
+        fig.suptitle(suptitle, fontsize=9)
     fig.tight_layout()
     path = Path(path)
     save_figure(fig, path, dpi=dpi)

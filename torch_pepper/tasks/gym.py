@@ -2,7 +2,7 @@
 
 Writes ``results.json``, ``policies.pt`` (each algorithm's final mean policies), ``curves.png``
 and, where the env renders (MuJoCo's ``rgb_array``), ``frames.png``: a strip of frames of the
-best trial's final mean policy of the first algorithm.
+final evaluation episode of the first algorithm's best trial.
 """
 
 from __future__ import annotations
@@ -12,6 +12,8 @@ import sys
 from pathlib import Path
 
 import torch
+
+from ..saved import MeanPolicyActor, load_policy
 
 #: frames in ``frames.png``
 FRAMES = 8
@@ -40,52 +42,23 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -
     plot_curves(results, out / "curves.png", ylabel="return of the mean policy")
     algo = next(iter(results["algorithms"]))
     try:
-        draw_frames(x["env_id"], torch.load(out / "policies.pt")[algo], results["algorithms"][algo],
-                    out / "frames.png", title=f"{x['env_id']}: {algo}")
+        draw_frames(load_policy(out, algo), out / "frames.png", title=f"{x['env_id']}: {algo}")
     except Exception as exc:  # no OpenGL, an env without rgb_array: the figure is an extra
         print(f"torch-pepper: no frames.png ({type(exc).__name__}: {' '.join(str(exc).split())[:200]})",
               file=sys.stderr)
     return results
 
 
-@torch.no_grad()
-def draw_frames(env_id: str, policy: dict, entry: dict, path: Path, title: str, frames: int = FRAMES) -> Path:
-    """Play the best trial's mean policy once (``policy``: a ``policies.pt`` entry) and save
-    ``frames`` rendered frames, evenly spread over the episode, as one strip."""
-    from torchrl.envs import TransformedEnv
-    from torchrl.envs.utils import step_mdp
-
-    from ..envs.features import ObservationFeatures, feature_transform, find_transform
-    from ..envs.gym import GymFactory
+def draw_frames(actor: MeanPolicyActor, path: Path, title: str, frames: int = FRAMES) -> Path:
+    """Replay the final evaluation episode of ``actor`` (a :func:`~torch_pepper.load_policy`
+    actor of a Gymnasium env: the same seed, so the same return) and save ``frames`` rendered
+    frames, evenly spread over the episode (all of them if it is shorter), as one strip."""
+    from ..play import play_episodes
     from ..plotting.nao import save_pose_grid
 
-    best = int(torch.tensor(entry["final"]["return"]).argmax())
-    theta, T = policy["mean"][best].to(torch.float64), policy["max_steps"]
-    base = GymFactory(env_id, render_mode="rgb_array")(num_envs=1)
-    env = TransformedEnv(base, feature_transform(policy["features"], max_steps=T), auto_unwrap=False)
-    obs = find_transform(env, ObservationFeatures)
-    env.observation_spec  # builds the transforms' specs
-    if obs is not None and policy["loc"] is not None:
-        obs.set_statistics(policy["loc"][best], policy["scale"][best])
-    every = max(1, T // (8 * frames))  # frames kept while playing: at most 8x those shown
-    played, total = {}, 0.0  # step -> its frame, before its action
-    td = env.reset()
-    spec = env.action_spec
-    for t in range(T):
-        played[t] = base._env.render()[0]
-        if (t - 1) % every:  # keep the last step's frame and every `every`-th one
-            played.pop(t - 1, None)
-        a = theta @ td.get("features").reshape(-1).to(theta.dtype)
-        td.set("action", spec.project(a.reshape(spec.shape).to(spec.dtype)))  # within the action bounds
-        td = env.step(td)
-        total += float(td.get(("next", "reward")).sum())
-        if bool(td.get(("next", "done")).any()):
-            break
-        td = step_mdp(td)
-    env.close()
-    kept = sorted(played)
-    pick = sorted(set(torch.linspace(0, len(kept) - 1, frames).round().long().tolist()))
-    images = [played[kept[i]] for i in pick]
-    titles = [f"step {kept[i]}" for i in pick]
-    titles[0] = f"{title}: return {total:.0f} over {kept[-1] + 1} steps; step 0"
-    return save_pose_grid(path, images, titles, ncols=min(len(images), 4))
+    (episode,) = play_episodes(actor.env, actor, episodes=1, seed=actor.seed)  # its length, to spread the frames
+    picks = sorted(set(torch.linspace(0, episode.length - 1, frames).round().long().tolist()))
+    (episode,) = play_episodes(actor.env, actor, episodes=1, seed=actor.seed, frames_at=set(picks))
+    suptitle = f"{title}, trial {actor.trial}: return {episode.total:.4g} over {episode.length} steps"
+    return save_pose_grid(path, list(episode.frames.values()), [f"step {t}" for t in episode.frames],
+                          ncols=min(len(picks), 4), suptitle=suptitle)
