@@ -129,7 +129,9 @@ def test_a_zero_dimensional_action_is_one_action_dim(tmp_path, scalar_env):
 @pytest.mark.parametrize("env, features, named", [
     ("NoSuchEnv-v0", "observation", "torch-pepper: Gymnasium cannot make 'NoSuchEnv-v0'"),
     ("CartPole-v1", "observation", "torch-pepper: train needs continuous actions; CartPole-v1 has OneHot actions"),
-    ("unlimited", "time", "torch-pepper: the env has no time limit of its own: give --max-steps T (the episode"),
+    ("unlimited", "time", "torch-pepper: the env has no time limit of its own, and an episode of zero actions did "
+     "not end within 10000 steps: give --max-steps T (the episode"),
+    ("unlimited", "observation", "torch-pepper: the env has no time limit of its own: give --max-steps T (the"),
 ])
 def test_an_env_the_run_cannot_use_is_a_usage_error_that_leaves_nothing(tmp_path, capsys, scalar_env, env, features,
                                                                         named):
@@ -140,3 +142,37 @@ def test_an_env_the_run_cannot_use_is_a_usage_error_that_leaves_nothing(tmp_path
     err = capsys.readouterr().err
     assert err.startswith(named) and err.count("\n") == 1, err
     assert list(tmp_path.iterdir()) == []
+
+
+class FixedLengthEnv(gym.Env):
+    """A point drifting by its action that ends every episode after 7 steps by itself, with no
+    time limit declared: reward ``-|x|_1``."""
+
+    def __init__(self):
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype="float32")
+        self.observation_space = gym.spaces.Box(-10.0, 10.0, shape=(2,), dtype="float32")
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.t = self.np_random.uniform(-1.0, 1.0, 2).astype("float32"), 0
+        return self.x, {}
+
+    def step(self, action):
+        self.x, self.t = (self.x + 0.1 * action).astype("float32"), self.t + 1
+        return self.x, -float(abs(self.x).sum()), self.t == 7, False, {}
+
+
+def test_time_features_take_the_episode_length_of_an_env_without_a_time_limit_from_a_probe():
+    from torchrl.envs import GymEnv
+
+    from torch_pepper import train
+
+    gym.register("TorchPepperTest/FixedLength-v0", entry_point=FixedLengthEnv)
+    try:
+        with pytest.warns(UserWarning, match="an episode of zero actions ended after 7 steps"):
+            res = train(lambda: GymEnv("TorchPepperTest/FixedLength-v0"), "pepper", "time", iterations=1,
+                        rollouts=2, progress=False)
+    finally:
+        gym.registry.pop("TorchPepperTest/FixedLength-v0")
+    assert res["config"]["max_steps"] == 7 and res["config"]["feature_dim"] == 7
+    assert res["algorithms"]["pepper"]["final"]["length"] == [7.0]

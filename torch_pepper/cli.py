@@ -128,6 +128,8 @@ def _add_task(sub, spec: TaskSpec) -> None:
         if option.positional:  # optional only for --resume: checked in _prepare
             p.add_argument(option.name, nargs="?", default=None, type=option.parse, metavar=option.metavar,
                            help=option.help)
+        elif option.switch:
+            add(option.flag, option.help, action="store_true")
         else:
             add(option.flag, option.help, type=option.parse, metavar=option.metavar)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

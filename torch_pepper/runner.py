@@ -119,13 +119,14 @@ def _stats(x: Tensor) -> tuple[float, float]:
 
 
 def evaluate_mean(task: Task, search: Search) -> dict[str, Tensor]:
-    """The mean policy's return and task metrics, per trial ``(*B,)``, played under torchrl's
-    ``ExplorationType.DETERMINISTIC``."""
+    """The mean policy's return (the mean over its episodes) and task metrics, per trial
+    ``(*B,)``, played under torchrl's ``ExplorationType.DETERMINISTIC``."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = task.env.episode(search.mean.unsqueeze(-3))  # one rollout per learner: [*B, 1, T]
-    out = {"return": episode_returns(td)[..., 0]}
+        # one rollout per learner, [*B, 1, T], or N where the env plays N evaluation episodes
+        td = task.env.episode(search.mean.unsqueeze(-3))
+    out = {"return": episode_returns(td).mean(-1)}
     out.update({k: v.reshape(out["return"].shape) for k, v in task.metrics(td, search).items()})
     return out
 

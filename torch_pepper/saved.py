@@ -33,7 +33,7 @@ STEP_KEY = "policy_step"
 
 #: The entries of a ``policies.pt`` policy that :class:`MeanPolicyActor` is built from.
 _LAYOUT = ("mean", "features", "max_steps", "num_features", "observation_keys", "loc", "scale", "action_shape",
-           "action_dtype", "bounds", "env", "final_seed")
+           "action_dtype", "bounds", "env", "final_seeds")
 
 
 class MeanPolicyActor(TensorDictModuleBase):
@@ -122,9 +122,9 @@ def load_policy(path: str | Path, algorithm: str | None = None, *, trial: int | 
 
     Returns:
         a :class:`MeanPolicyActor` for ``env.rollout(T, actor)`` on the env the run used; its
-        ``seed`` is the one its final evaluation episode had (``final_seed + trial``: the
-        run seeds each pass, and Gymnasium's vector env its copy ``b`` with the pass's seed
-        plus ``b``), so that a one-copy ``GymFactory`` env seeded with it replays that episode.
+        ``seed`` is the one its final evaluation episode had (``policies.pt``'s
+        ``final_seeds``), so that a one-copy ``GymFactory`` env seeded with it replays that
+        episode.
 
     Raises:
         ValueError: no ``policies.pt`` at ``path``, one written before the policies kept their
@@ -161,4 +161,4 @@ def load_policy(path: str | Path, algorithm: str | None = None, *, trial: int | 
         num_features=entry["num_features"], observation_keys=entry["observation_keys"] or (),
         loc=per_trial(entry["loc"]), scale=per_trial(entry["scale"]), action_shape=entry["action_shape"],
         action_dtype=entry["action_dtype"], bounds=entry["bounds"], env=entry["env"],
-        seed=entry["final_seed"] + trial, trial=trial)
+        seed=entry["final_seeds"][trial], trial=trial)

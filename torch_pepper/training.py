@@ -22,7 +22,7 @@ from torchrl.envs import EnvBase, SerialEnv, StepCounter, TransformedEnv
 
 from .envs.features import (FEATURE_KINDS, ObservationFeatures, TimeFeatures, feature_transform, find_transform,
                             statistics)
-from .envs.rollouts import EnvEpisodes, EnvSetupError, action_dim, flat_batch
+from .envs.rollouts import EnvEpisodes, EnvSetupError, action_dim, flat_batch, innermost
 from .functional import valid_mask
 from .names import SPACES, missing_extra
 from .objectives.weighting import make_weighting
@@ -39,15 +39,9 @@ __all__ = ["default_init_variance", "train"]
 ACTION_SPREAD = 0.5
 
 
-def _innermost(env: EnvBase) -> EnvBase:
-    while isinstance(env, TransformedEnv):
-        env = env.base_env
-    return env
-
-
 def _gym_spec(env: EnvBase):
     """The Gymnasium ``EnvSpec`` behind a torchrl Gym wrapper (or its vector env), else None."""
-    gym_env = getattr(_innermost(env), "_env", None)
+    gym_env = getattr(innermost(env), "_env", None)
     return getattr(gym_env, "spec", None) or getattr(getattr(gym_env, "envs", [None])[0], "spec", None)
 
 
@@ -63,7 +57,7 @@ def _episode_length(env: EnvBase) -> int | None:
 
 def _env_name(env: EnvBase) -> str:
     """The Gymnasium id, or the class name of the innermost env."""
-    return getattr(_gym_spec(env), "id", None) or type(_innermost(env)).__name__
+    return getattr(_gym_spec(env), "id", None) or type(innermost(env)).__name__
 
 
 class _EnvState(IterationHook):
@@ -82,7 +76,7 @@ class _EnvState(IterationHook):
         # copies: the moments are updated in place by the evaluation that follows
         loc, scale = (x.clone() for x in statistics(moments)) if moments is not None else (None, None)
         self.policies[algo] = {"iteration": iteration, "mean": search.mean.detach().cpu().clone(),
-                               "loc": loc, "scale": scale, "final_seed": self.episodes.next_seed}
+                               "loc": loc, "scale": scale, "final_seeds": self.episodes.eval_seeds()}
 
     def state_dict(self) -> dict:
         return {"episodes": self.episodes.state_dict(), "policies": self.policies}
@@ -114,6 +108,32 @@ def _mean_square_norm(time: TimeFeatures | None, obs: ObservationFeatures | None
     if obs is not None:
         total += obs.num_features
     return total
+
+
+#: The longest probe episode :func:`train` plays to find the episode length of time features.
+PROBE_STEPS = 10_000
+
+
+def _probe_length(make_env: Callable[..., EnvBase]) -> int:
+    """The length of one episode of zero actions on a fresh env (its first row to end), with a
+    ``UserWarning`` that says so: the ``T`` of time features for an env that ends every
+    episode after a fixed number of steps but declares no time limit. An
+    :class:`EnvSetupError` naming ``max_steps`` if it has not ended after :data:`PROBE_STEPS`."""
+    import warnings
+
+    env = _make(make_env, 1) if _takes_num_envs(make_env) else _make(make_env)
+    try:
+        zero = env.action_spec.zero()
+        td = env.rollout(PROBE_STEPS, lambda td: td.set("action", zero), break_when_any_done=True)
+    finally:
+        env.close(raise_if_closed=False)
+    if not bool(td.get(("next", "done"))[..., -1, :].any()):  # td [*B, steps]: the last step ended it
+        raise EnvSetupError(f"the env has no time limit of its own, and an episode of zero actions did not end "
+                            f"within {PROBE_STEPS} steps", "max_steps", "T (the episode length)")
+    T = int(td.shape[-1])
+    warnings.warn(f"the env declares no time limit; an episode of zero actions ended after {T} steps, so the time "
+                  f"features cover T = {T} steps (pass max_steps to choose T)", UserWarning, stacklevel=3)
+    return T
 
 
 def _takes_num_envs(make_env: Callable[..., EnvBase]) -> bool:
@@ -158,6 +178,8 @@ def train(
     seed: int = 0,
     out: str | Path | None = None,
     max_steps: int | None = None,
+    eval_episodes: int = 1,
+    common_starts: bool = False,
     num_features: int | None = None,
     observation_keys: Sequence | None = None,
     latent_dim: int | str | None = None,
@@ -198,7 +220,16 @@ def train(
             statistics and feature layout: :func:`torch_pepper.load_policy` makes an actor
             of one); None: nothing is kept on disk.
         max_steps: ``T``; default the env's own time limit (a ``StepCounter`` or a Gymnasium
-            ``max_episode_steps``). Episodes end at ``T`` or earlier, when the env says done.
+            ``max_episode_steps``), or with time features alone, for an env without one, the
+            length of a probe episode of zero actions (with a warning; an env whose probe does
+            not end within :data:`PROBE_STEPS` steps is refused). Episodes end at ``T`` or
+            earlier, when the env says done.
+        eval_episodes: episodes per evaluation of a mean policy; its return and length are
+            their means.
+        common_starts: common random numbers for envs with random starts: the rollouts of an
+            iteration all start from one seed, a new one each iteration, and the evaluation's
+            episodes from the same fixed seeds every time (a Gymnasium env under torchrl's
+            ``GymWrapper`` only; see :class:`~torch_pepper.envs.rollouts.EnvEpisodes`).
         num_features, observation_keys: of the feature transforms
             (:func:`~torch_pepper.envs.feature_transform`).
         latent_dim: PePPER's ``n``; default ``ceil(d / 2)``.
@@ -248,6 +279,8 @@ def train(
     env, eval_base, first = _build_envs(make_env, trials, rollouts)
     try:
         T = max_steps if max_steps is not None else _episode_length(first)
+        if T is None and features == "time":
+            T = _probe_length(make_env)
         if T is None:
             raise EnvSetupError("the env has no time limit of its own", "max_steps", "T (the episode length)")
         if isinstance(T, bool) or not isinstance(T, int) or T < 1:
@@ -267,7 +300,8 @@ def train(
                                 f"actions of dtype {action_spec.dtype}")
         d = action_dim(rollout_env)
         p = rollout_env.observation_spec["features"].shape[-1]
-        episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=trials, seed=seed)
+        episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=trials, seed=seed,
+                               eval_episodes=eval_episodes, common_starts=common_starts)
         obs = episodes.observation["rollout"]
         time = find_transform(rollout_env, TimeFeatures)
         if init_variance is None:
@@ -278,7 +312,8 @@ def train(
             init_variance=init_variance, seed=seed, device=device, variance_floor=variance_floor,
             checkpoint_every=checkpoint_every, estep=estep,
             extra={"env": env_name, "features": features, "max_steps": T, "feature_dim": p, "weighting": weighting,
-                   "temperature": temperature, "space": space, **(extra or {})},
+                   "temperature": temperature, "space": space, "eval_episodes": eval_episodes,
+                   "common_starts": common_starts, **(extra or {})},
         )
         if isinstance(cfg.latent_dim, int) and cfg.latent_dim > d:
             raise EnvSetupError(f"latent_dim {cfg.latent_dim} exceeds the env's {d} action dims; give 1 to {d} or "
@@ -305,5 +340,6 @@ def train(
 
 
 def _metrics(td: TensorDictBase, search) -> dict[str, Tensor]:
-    """The mean policy's episode length (steps before the env said done, or ``T``)."""
-    return {"length": valid_mask(td.get(("next", "done")).squeeze(-1)).sum(-1)[..., 0].to(torch.float64)}
+    """The mean policy's episode length (steps before the env said done, or ``T``; the mean
+    over its evaluation episodes ``[*B, N, T]``)."""
+    return {"length": valid_mask(td.get(("next", "done")).squeeze(-1)).sum(-1).to(torch.float64).mean(-1)}

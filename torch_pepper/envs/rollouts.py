@@ -7,14 +7,14 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 from torchrl.data import Bounded
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from ..functional import valid_mask
 from ..policies import THETA_KEY
 from .features import ObservationFeatures, RunningMoments, find_transform, statistics
 
-__all__ = ["EnvEpisodes", "EnvSetupError", "action_dim", "flat_batch"]
+__all__ = ["EnvEpisodes", "EnvSetupError", "action_dim", "flat_batch", "innermost"]
 
 
 class EnvSetupError(ValueError):
@@ -30,6 +30,28 @@ class EnvSetupError(ValueError):
     def __init__(self, problem: str, keyword: str | None = None, value: str = "") -> None:
         self.problem, self.keyword, self.value = problem, keyword, value
         super().__init__(problem if keyword is None else f"{problem}: pass {keyword}={value}")
+
+
+def innermost(env: EnvBase) -> EnvBase:
+    """The env under ``env``'s ``TransformedEnv`` layers."""
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    return env
+
+
+def _row_seeder(env: EnvBase):
+    """``seed_rows(seeds)`` that seeds each row of ``env`` with its own seed (a list of one per
+    row): Gymnasium's env (vector or single) under torchrl's ``GymWrapper``; else an
+    :class:`EnvSetupError`. The next reset of each row then draws from its seeded generator."""
+    import gymnasium as gym
+
+    inner = getattr(innermost(env), "_env", None)
+    if isinstance(inner, gym.vector.VectorEnv):
+        return lambda seeds: inner.reset(seed=list(seeds))
+    if isinstance(inner, gym.Env):
+        return lambda seeds: inner.reset(seed=seeds[0])
+    raise EnvSetupError(f"common starts seed every row of the env alone, which needs a Gymnasium env under torchrl's "
+                        f"GymWrapper (e.g. GymFactory(env_id)); got {type(innermost(env)).__name__}")
 
 
 def flat_batch(env: EnvBase) -> int:
@@ -87,6 +109,13 @@ class EnvEpisodes:
         seed: every pass first seeds the env with ``seed`` plus the pass count (restored
             with :meth:`state_dict`), so a resumed run plays the same episodes.
         dtype: of the features, actions and ``Theta`` the episodes return.
+        eval_episodes: ``N``, the episodes the mean policy plays per evaluation; its
+            TensorDict then has ``N`` rows per learner, ``[*B, N, T]``.
+        common_starts: common random numbers: each row of the env is seeded alone, every
+            rollout of one call (an iteration) with the same seed, ``seed + N + calls`` so far,
+            and the evaluation's episode ``j`` always with ``seed + j`` (a Gymnasium env
+            under torchrl's ``GymWrapper`` only). The rollouts of an iteration then differ
+            only by their parameters, and the curves of the mean policy only by the policy.
 
     ``episode(theta)``: ``theta`` ``(*B, H, d, p)`` -> TensorDict ``[*B, H, T]`` with
     ``"features"``, ``"action"`` (``Theta phi``, before the env's action bounds clip it),
@@ -98,8 +127,12 @@ class EnvEpisodes:
     """
 
     def __init__(self, rollout_env: EnvBase, eval_env: EnvBase, *, max_steps: int, groups: int, seed: int,
-                 dtype: torch.dtype = torch.float64) -> None:
+                 dtype: torch.dtype = torch.float64, eval_episodes: int = 1, common_starts: bool = False) -> None:
         self.envs = {"rollout": rollout_env, "eval": eval_env}
+        if isinstance(eval_episodes, bool) or not isinstance(eval_episodes, int) or eval_episodes < 1:
+            raise ValueError(f"eval_episodes must be a whole number >= 1, got {eval_episodes!r}")
+        self.eval_episodes = eval_episodes
+        self.seed_rows = {k: _row_seeder(e) for k, e in self.envs.items()} if common_starts else None
         for env in self.envs.values():
             env.observation_spec  # builds the transforms' specs: ObservationFeatures learns its dims there
         self.max_steps, self.groups, self.seed, self.dtype = int(max_steps), int(groups), int(seed), dtype
@@ -108,62 +141,81 @@ class EnvEpisodes:
         self.moments = None if obs is None else RunningMoments(obs.obs_dim, (self.groups,))
         self.bounds = _action_bounds(rollout_env, dtype)
         self.passes = 0
+        self.calls = 0  # of the rollouts (common starts seed by it)
         self.stepped: set[int] = set()  # ids of the envs stepped in this process (the two may be one)
 
     def restart(self) -> None:
-        """Forget the statistics and the pass count: a new algorithm starts as the first did."""
-        self.passes = 0
+        """Forget the statistics and the pass counts: a new algorithm starts as the first did."""
+        self.passes = self.calls = 0
         if self.moments is not None:
             self.moments = RunningMoments(self.moments.mean.shape[-1], (self.groups,))
 
-    @property
-    def next_seed(self) -> int:
-        """The seed of the next pass."""
-        return self.seed + self.passes
+    def eval_seeds(self) -> list[int]:
+        """The seed the next evaluation gives each learner's first episode, as a one-copy
+        Gymnasium env replays it: with common starts ``seed``; else the seed of its pass plus
+        its row in the pass (Gymnasium's vector env seeds its copy ``i`` with the seed plus ``i``)."""
+        if self.seed_rows is not None:
+            return [self.seed] * self.groups
+        n = flat_batch(self.envs["eval"])
+        rows = [b * self.eval_episodes for b in range(self.groups)]
+        return [self.seed + self.passes + r // n + r % n for r in rows]
 
     def state_dict(self) -> dict:
-        return {"passes": self.passes, "moments": None if self.moments is None else self.moments.state_dict()}
+        return {"passes": self.passes, "calls": self.calls,
+                "moments": None if self.moments is None else self.moments.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.passes = state["passes"]
+        self.passes, self.calls = state["passes"], state.get("calls", 0)
         if self.moments is not None:
             self.moments.load_state_dict(state["moments"])
 
     @torch.no_grad()
     def episode(self, theta: Tensor) -> TensorDictBase:
-        lead, (d, p) = theta.shape[:-2], theta.shape[-2:]
         which = "eval" if exploration_type() == ExplorationType.DETERMINISTIC else "rollout"
+        if which == "eval":  # the mean policies (*B, 1, d, p): N episodes each
+            theta = theta.expand(*theta.shape[:-3], self.eval_episodes, *theta.shape[-2:])
+        lead, (d, p) = theta.shape[:-2], theta.shape[-2:]
         env = self.envs[which]
         rows = theta.reshape(-1, d, p).to(dtype=self.dtype, device=env.device)  # the search may live elsewhere
         N = rows.shape[0]
         if N % self.groups:
             raise ValueError(f"theta of shape {tuple(theta.shape)} does not split into {self.groups} learners")
         learner = torch.arange(self.groups).repeat_interleave(N // self.groups)
+        if which == "eval":  # common starts: episode j of every learner seeded seed + j
+            seeds = self.seed + torch.arange(N) % self.eval_episodes
+        else:  # every rollout of this call alike
+            seeds = torch.full((N,), self.seed + self.eval_episodes + self.calls)
+            self.calls += 1
         n = flat_batch(env)
         parts = []
         for start in range(0, N, n):
             idx = torch.arange(start, min(start + n, N))
             pad = idx[-1:].expand(n - idx.numel())  # a partial last pass repeats its last row
             take = torch.cat([idx, pad])
-            parts.append(self._play(env, which, rows[take], learner[take], idx.numel()))
+            parts.append(self._play(env, which, rows[take], learner[take], idx.numel(), seeds[take].tolist()))
         td = torch.cat(parts, 0)[:N].reshape(*lead, self.max_steps)
         self._fold(td)
         # each rollout's Theta, held for its episode: a view, no copy per step
         td.set(THETA_KEY, rows.reshape(*lead, 1, d, p).expand(*lead, self.max_steps, d, p))
         return td
 
-    def _play(self, env: EnvBase, which: str, theta: Tensor, learner: Tensor, real: int) -> TensorDictBase:
-        """One pass: ``theta`` ``(n, d, p)`` on the ``n`` env rows -> ``[n, T]``."""
+    def _play(self, env: EnvBase, which: str, theta: Tensor, learner: Tensor, real: int,
+              seeds: list[int]) -> TensorDictBase:
+        """One pass: ``theta`` ``(n, d, p)`` on the ``n`` env rows -> ``[n, T]`` (``seeds``: each
+        row's, used with common starts)."""
         n, T = theta.shape[0], self.max_steps
         obs = self.observation[which]
         if obs is not None and self.moments is not None:
             loc, scale = statistics(self.moments)
             shape = (*env.batch_size, obs.obs_dim)
             obs.set_statistics(loc[learner].reshape(shape), scale[learner].reshape(shape))
-        try:
-            env.set_seed(self.next_seed)
-        except NotImplementedError:  # an env without seeding: its own randomness decides
-            pass
+        if self.seed_rows is not None:
+            self.seed_rows[which](seeds)
+        else:
+            try:
+                env.set_seed(self.seed + self.passes)
+            except NotImplementedError:  # an env without seeding: its own randomness decides
+                pass
         self.passes += 1
         keys = ["features", ("next", "reward"), ("next", "done")] + (list(obs.in_keys) if obs is not None else [])
         td = env.reset(_reset_every_row(env) if id(env) in self.stepped else None)

@@ -99,6 +99,7 @@ class TaskOption:
         in_config: True if the value changes results: it then travels in ``RunConfig.extra``
             (and so in ``results.json`` and the checkpoint's configuration); False: it is a
             keyword of the task's ``run`` (e.g. how many worker processes).
+        switch: a flag without a value that turns the option on (``parse`` is then unused).
     """
 
     name: str
@@ -107,6 +108,7 @@ class TaskOption:
     in_config: bool
     metavar: str = "X"
     positional: bool = False
+    switch: bool = False
 
     @property
     def flag(self) -> str:
@@ -253,6 +255,7 @@ GYM = TaskSpec(
         variance_floor=1e-6, env_id=None,
         # Gymnasium's tasks draw random start states: open-loop time features cannot react to them
         features="observation", max_steps=None, weighting="reps", temperature=None, space=None,
+        eval_episodes=1, common_starts=False,
     )),
     options=(
         TaskOption("env_id", str, "the Gymnasium env id", in_config=True, metavar="ENV_ID", positional=True),
@@ -261,6 +264,10 @@ GYM = TaskSpec(
                    in_config=True, metavar="F"),
         TaskOption("max_steps", whole_number(1), "T, steps per episode",
                    in_config=True, metavar="T"),
+        TaskOption("eval_episodes", whole_number(1), "episodes per evaluation of a mean policy (its return: their "
+                   "mean)", in_config=True, metavar="N"),
+        TaskOption("common_starts", bool, "common random numbers: an iteration's rollouts start from one seed, "
+                   "the evaluations from fixed seeds", in_config=True, switch=True),
         TaskOption("weighting", one_of(*WEIGHTINGS), "how the EM algorithms weigh rollouts: reps (returns of "
                    "any sign) or topk (the thesis's; rewards >= 0 or --temperature)", in_config=True, metavar="W"),
         TaskOption("temperature", number_above(0.0), "lambda of the reward transform exp(lambda r) of --weighting "

@@ -23,7 +23,7 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -
     """Train every algorithm of ``cfg`` on ``cfg.extra["env_id"]``; see the module docstring.
 
     ``cfg.extra``: ``env_id``, ``features``, ``max_steps``, ``weighting``, ``temperature``,
-    ``space`` (None: derived, see :func:`torch_pepper.train`).
+    ``space`` (None: derived, see :func:`torch_pepper.train`), ``eval_episodes``, ``common_starts``.
     """
     os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders offscreen, without a display
     from ..envs.gym import GymFactory
@@ -35,7 +35,8 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -
         GymFactory(x["env_id"]), cfg.algos, x["features"], iterations=cfg.iterations, rollouts=cfg.rollouts,
         elites=cfg.elites, trials=cfg.trials, seed=cfg.seed, out=out, max_steps=x["max_steps"],
         latent_dim=cfg.latent_dim, init_variance=cfg.init_variance, weighting=x["weighting"],
-        temperature=x["temperature"], space=x["space"], variance_floor=cfg.variance_floor, estep=cfg.estep,
+        temperature=x["temperature"], space=x["space"], eval_episodes=x["eval_episodes"],
+        common_starts=x["common_starts"], variance_floor=cfg.variance_floor, estep=cfg.estep,
         device=cfg.device, resume=resume, progress=progress, logger=logger, checkpoint_every=cfg.checkpoint_every,
         extra={"env_id": x["env_id"]}, name="gym",
     )
