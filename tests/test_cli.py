@@ -93,13 +93,24 @@ def test_defaults_build_the_documented_run_config(name, tmp_path, monkeypatch):
         "bukin": RunConfig(algos=["pepper"], trials=10, iterations=100, rollouts=20, elites=5, latent_dim=1,
                            init_variance=4.0, variance_floor=1e-12, extra={"temperature": 0.01}),
         # None: derived from the env by torch_pepper.train
-        "gym": RunConfig(algos=["pepper"], trials=1, iterations=100, rollouts=20, elites=None, latent_dim=None,
-                         init_variance=None, variance_floor=1e-6,
+        "gym": RunConfig(algos=["pepper-adaptive"], trials=1, iterations=100, rollouts=20, elites=None,
+                         latent_dim=None, init_variance=None, variance_floor=1e-6,
                          extra={"env_id": "Pendulum-v1", "features": "observation", "max_steps": None,
-                                "weighting": "reps", "temperature": None, "space": None}),
+                                "eval_episodes": 1, "common_starts": False, "weighting": "reps",
+                                "temperature": None, "space": None}),
     }[name]
     assert seen["cfg"] == expected
     assert seen["options"] == ({"workers": 2} if name in ("nao", "arm") else {})
+
+
+def test_train_and_the_gym_command_share_their_defaults():
+    """One recommended algorithm and one feature kind, whichever way a user starts a gym run."""
+    from torch_pepper import train
+
+    params = inspect.signature(train).parameters
+    gym = TASKS["gym"].defaults
+    assert params["algorithm"].default == gym["algos"] == "pepper-adaptive"
+    assert params["features"].default == gym["features"] == "observation"
 
 
 # ---- start-up ------------------------------------------------------------------------------

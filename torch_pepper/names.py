@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 
-__all__ = ["ALGORITHMS", "COMPARISON", "EXTRAS", "FEATURE_KINDS", "OPTIONAL", "PAIRED", "PEERS", "SPACES", "WEIGHTINGS",
+__all__ = ["ALGORITHMS", "COMPARISON", "DEFAULT_ALGORITHM", "DEFAULT_FEATURES", "EXTRAS", "FEATURE_KINDS", "OPTIONAL", "PAIRED", "PEERS", "SPACES", "WEIGHTINGS",
            "installed", "missing_extra"]
 
 #: Every algorithm name, in the order the command line lists them.
@@ -42,6 +42,12 @@ PAIRED = ("ars", "pgpe")
 #: The feature choices of :func:`torch_pepper.train` and ``torch-pepper gym --features``:
 #: time (open loop), the observation (feedback), or both.
 FEATURE_KINDS = ("time", "observation", "time+observation")
+
+#: The defaults of :func:`torch_pepper.train` and ``torch-pepper gym``: the recommended
+#: algorithm, and feedback features (Gymnasium's tasks draw random start states, which an
+#: open-loop movement of time features cannot react to).
+DEFAULT_ALGORITHM = "pepper-adaptive"
+DEFAULT_FEATURES = "observation"
 
 #: How the EM losses weigh rollouts: the thesis's top-k, or REPS (signed returns).
 WEIGHTINGS = ("topk", "reps")

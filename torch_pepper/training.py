@@ -24,7 +24,7 @@ from .envs.features import (FEATURE_KINDS, ObservationFeatures, TimeFeatures, fe
                             statistics)
 from .envs.rollouts import EnvEpisodes, EnvSetupError, action_dim, flat_batch, innermost
 from .functional import valid_mask
-from .names import SPACES, missing_extra
+from .names import DEFAULT_ALGORITHM, DEFAULT_FEATURES, SPACES, missing_extra
 from .objectives.weighting import make_weighting
 from .runner import IterationHook, RunConfig, Task, run_task
 from .search.registry import ADAPTIVE_EPSILON
@@ -168,8 +168,8 @@ def _build_envs(make_env: Callable[..., EnvBase], trials: int, rollouts: int) ->
 
 def train(
     make_env: Callable[..., EnvBase],
-    algorithm: str | Sequence[str] = "pepper",
-    features: str = "time",
+    algorithm: str | Sequence[str] = DEFAULT_ALGORITHM,
+    features: str = DEFAULT_FEATURES,
     *,
     iterations: int = 100,
     rollouts: int = 20,
@@ -208,9 +208,11 @@ def train(
             at a time, and the evaluation pads its ``trials`` rows to ``n``). If ``make_env``
             takes a ``num_envs`` keyword, it is asked for ``trials x rollouts`` rows for the
             rollouts (one pass per iteration) and ``trials`` for the evaluation.
-        algorithm: a name of :data:`torch_pepper.names.ALGORITHMS`, or several.
-        features: ``"time"`` (open loop: a movement over the episode), ``"observation"``
-            (feedback: a linear policy of the normalised state), ``"time+observation"``.
+        algorithm: a name of :data:`torch_pepper.names.ALGORITHMS`, or several; default
+            ``pepper-adaptive``, the recommended one (``torch-pepper gym``'s default too).
+        features: ``"observation"`` (the default, as for ``torch-pepper gym``: feedback, a
+            linear policy of the normalised state), ``"time"`` (open loop: a movement over
+            the episode), ``"time+observation"``.
         iterations, rollouts, trials, seed: as on the command line (``trials`` independent
             learners, batched).
         elites: how many of the best rollouts an update uses; None: each algorithm's own

@@ -24,7 +24,7 @@ from importlib import import_module
 from types import MappingProxyType
 from typing import Any
 
-from ..names import COMPARISON, FEATURE_KINDS, SPACES, WEIGHTINGS
+from ..names import COMPARISON, DEFAULT_ALGORITHM, DEFAULT_FEATURES, FEATURE_KINDS, SPACES, WEIGHTINGS
 
 __all__ = ["TASKS", "COMMON_DEFAULTS", "TaskOption", "TaskSpec", "number_above", "one_of", "whole_number"]
 
@@ -251,10 +251,10 @@ GYM = TaskSpec(
     # None: derived from the env by torch_pepper.train (latent_dim ceil(d / 2), init_variance
     # from the action range, elites each algorithm's own, max_steps the env's time limit)
     defaults=MappingProxyType(dict(
-        algos="pepper", trials=1, iterations=100, rollouts=20, elites=None, latent_dim=None, init_variance=None,
-        variance_floor=1e-6, env_id=None,
-        # Gymnasium's tasks draw random start states: open-loop time features cannot react to them
-        features="observation", max_steps=None, weighting="reps", temperature=None, space=None,
+        algos=DEFAULT_ALGORITHM, trials=1, iterations=100, rollouts=20, elites=None, latent_dim=None,
+        init_variance=None, variance_floor=1e-6, env_id=None,
+        # train's defaults (names.py)
+        features=DEFAULT_FEATURES, max_steps=None, weighting="reps", temperature=None, space=None,
         eval_episodes=1, common_starts=False,
     )),
     options=(
