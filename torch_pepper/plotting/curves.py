@@ -62,6 +62,21 @@ def _band(ax, entry: dict, name: str, metric: str = "return") -> None:
     ax.fill_between(it, mean - std, mean + std, color=c, alpha=0.12, lw=0)
 
 
+def _iteration_axis(ax) -> None:
+    """x label ``iteration``, whole-numbered ticks only."""
+    from matplotlib.ticker import MaxNLocator
+
+    ax.set_xlabel("iteration")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+
+
+def _setup(results: dict) -> str:
+    """``"<env or task>: N trials, H rollouts per iteration (k best ...)"``: the run, for a title."""
+    cfg = results["config"]
+    kept = "" if cfg["elites"] is None else f" (the {cfg['elites']} best where an algorithm keeps the best)"
+    return f"{cfg.get('env') or results['task']}: {cfg['trials']} trials, {cfg['rollouts']} rollouts per iteration{kept}"
+
+
 def _panels(algos: list[str]) -> list[tuple[str, list[str]]]:
     """Up to :data:`PANEL_LIMIT` algorithms: one panel. More: the thesis's comparison and
     PePPER's own in one, the peers in the other, each with :data:`REFERENCES`."""
@@ -80,17 +95,15 @@ def plot_curves(results: dict, path: Path, *, metric: str = "return", ylabel: st
     plt = pyplot()
     panels = _panels(list(results["algorithms"]))
     fig, axes = plt.subplots(1, len(panels), figsize=(7.5 * len(panels), 4.8), squeeze=False, sharey=True)
-    cfg = results["config"]
-    best = "default elites" if cfg["elites"] is None else f"{cfg['elites']} best"
     for ax, (title, names) in zip(axes[0], panels):
         for name in names:
             _band(ax, results["algorithms"][name], name, metric)
-        ax.set_xlabel("iteration")
+        _iteration_axis(ax)
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right", fontsize=8, ncol=1 + len(names) // 6)
     axes[0, 0].set_ylabel(ylabel or f"{metric} of the mean policy")
-    fig.suptitle(f"{results['task']}: {cfg['trials']} trials, {cfg['rollouts']} rollouts, {best}", fontsize=11)
+    fig.suptitle(f"{_setup(results)}\nline: mean over trials, band: +- one standard deviation", fontsize=10)
     fig.tight_layout()
     save_figure(fig, path)
 
@@ -114,7 +127,10 @@ def plot_pairs(results: dict, path: Path, *, lead: str = "pepper", metric: str =
         ax.set_title(f"{lead} vs {other}", fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right", fontsize=7)
-        ax.set_xlabel("iteration")
+        _iteration_axis(ax)
+    for row in axes:
+        row[0].set_ylabel(f"{metric} of the mean policy")
+    fig.suptitle(f"{_setup(results)}\nline: mean over trials, band: +- one standard deviation", fontsize=10)
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
 
