@@ -1,6 +1,6 @@
 """NAO learns to stand on its right leg with PePPER, written with the library's public pieces.
 
-    python examples/nao_one_leg.py [--iterations 30] [--workers 2] [--seed 0]
+    python examples/nao_one_leg.py [--iterations 30] [--workers 2] [--seed 0] [--out runs/nao_one_leg.png]
 
 The loop of ``torch-pepper nao`` (thesis Sec. 4.2), top to bottom: draw 20 rollouts'
 parameters ``Theta_h = M + W Z_h^T + E_h`` (each held for its whole episode), run them in
@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
@@ -42,6 +43,9 @@ class Args:
     workers: int = 2
     """pybullet worker processes (1: simulate in this process)"""
     seed: int = 0
+    """seed of every random draw"""
+    out: Path = Path("runs", "nao_one_leg.png")
+    """where the final pose goes"""
 
 
 def parse_args() -> Args:
@@ -91,7 +95,7 @@ def main() -> None:
     if isinstance(env, NaoRolloutPool):
         env.close()
     image = evaluator.render_pose(theta=policy.M.detach())
-    print("final pose:", save_pose_grid("nao_one_leg.png", [image], [f"after {args.iterations} iterations"]))
+    print("final pose:", save_pose_grid(args.out, [image], [f"after {args.iterations} iterations"]))
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@ trials whose mean policy stands on one leg after each iteration, with its 95 % b
 
     torch-pepper nao --algos pepper-adaptive,pepper --trials 10 --seed 0 --out runs/nao-s0
     torch-pepper nao --algos pepper-adaptive,pepper --trials 10 --seed 1 --out runs/nao-s1
-    python examples/nao_successes.py runs/nao-s0 runs/nao-s1 --out docs/nao_successes.png
+    python examples/nao_successes.py runs/nao-s0 runs/nao-s1 --out runs/nao_successes.png
 
 Each run folder's ``results.json`` holds ``"successes"`` per algorithm (every iteration);
 each run writes its own ``successes.png`` too. This script only pools them.
@@ -22,7 +22,8 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path, help="folders of torch-pepper nao runs (or their results.json)")
     ap.add_argument("--algos", default=None, help="comma-separated algorithms to draw (default: all in the runs)")
-    ap.add_argument("--out", type=Path, default=Path("nao_successes.png"))
+    ap.add_argument("--out", type=Path, default=Path("runs", "nao_successes.png"),
+                    help="the figure (default: runs/nao_successes.png)")
     args = ap.parse_args(argv)
     results = []
     for run in args.runs:
