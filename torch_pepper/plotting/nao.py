@@ -51,13 +51,21 @@ def save_pose_grid(path, images: Sequence, titles: Sequence[str] | None = None, 
 
 
 def pose_title(label: str, metrics: Mapping[str, float]) -> str:
-    """``"<label>: foot 5.4 cm, 2.0 s"`` (``" fell"`` appended for a fall)."""
-    fell = " fell" if metrics["fallen"] else ""
-    return f"{label}: foot {100 * metrics['left_foot_height']:.1f} cm, {metrics['held_seconds']:.1f} s{fell}"
+    """``"<label>: left sole 5.4 cm up, held 2.0 s"``, or ``"<label>: fell"`` (a fallen robot's
+    sole height says nothing).
+
+    >>> pose_title("trial 0", {"left_foot_height": -0.0004, "held_seconds": 0.0, "fallen": False})
+    'trial 0: left sole 0.0 cm up, held 0.0 s'
+    """
+    if metrics["fallen"]:
+        return f"{label}: fell"
+    cm = round(100 * metrics["left_foot_height"], 1) + 0.0  # + 0.0: no "-0.0"
+    return f"{label}: left sole {cm:.1f} cm up, held {metrics['held_seconds']:.1f} s"
 
 
-def plot_pose_figures(means: Mapping[int, object], out: Path, pose: Callable) -> list[Path]:
-    """``final_pose.png`` (Fig. 4.5/4.6), ``first_iterations.png`` (Fig. 4.7), ``grid.png`` (Fig. 4.8).
+def plot_pose_figures(means: Mapping[int, object], out: Path, pose: Callable, algo: str) -> list[Path]:
+    """``final_pose.png`` (Fig. 4.5/4.6), ``first_iterations.png`` (Fig. 4.7), ``grid.png`` (Fig. 4.8),
+    each titled with ``algo``, the algorithm whose mean policies they show.
 
     Args:
         means: ``{iteration: (trials, 26, p)}`` mean policies, as the task's recorder keeps them.
@@ -74,7 +82,8 @@ def plot_pose_figures(means: Mapping[int, object], out: Path, pose: Callable) ->
     def figure(name: str, thetas: list, labels: list[str], ncols: int) -> Path:
         shown = [pose(th) for th in thetas]
         return save_pose_grid(out / name, [img for img, _ in shown],
-                              [pose_title(lab, m) for lab, (_, m) in zip(labels, shown)], ncols=ncols)
+                              [pose_title(lab, m) for lab, (_, m) in zip(labels, shown)], ncols=ncols,
+                              suptitle=f"NAO, {algo}: mean policies")
 
     last = max(means)
     trials = min(FIGURE_TRIALS, means[last].shape[0])
@@ -151,7 +160,7 @@ def plot_successes(runs: Sequence[Mapping], path, *, algos: Sequence[str] | None
                          "for the algorithms asked for")
     if mark is not None:
         for a in (ax, low_ax):
-            a.axvline(mark, color="0.5", ls=":", lw=1)
+            a.axvline(mark, color="0.5", ls=":", lw=1, label=f"iteration {mark}: the thesis's first lift")
     low_ax.set_xlabel(f"iteration ({runs[0]['config']['rollouts']} rollouts each)")
     low_ax.set_ylabel("fallen", fontsize=8)
     low_ax.set_ylim(-0.02, max(0.5, low_ax.get_ylim()[1]))

@@ -210,7 +210,7 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, w
         plot_successes([results], out / "successes.png")
         algo = "pepper" if "pepper" in recorder.means else next(iter(recorder.means), None)
         if algo is not None:
-            plot_pose_figures(recorder.means[algo], out, task.env.pose)
+            plot_pose_figures(recorder.means[algo], out, task.env.pose, algo)
     finally:
         task.env.close()
     return results
