@@ -24,7 +24,7 @@ from importlib import import_module
 from types import MappingProxyType
 from typing import Any
 
-from ..names import COMPARISON, FEATURE_KINDS, SPACES, WEIGHTINGS
+from ..names import COMPARISON, DEFAULT_ALGORITHM, DEFAULT_FEATURES, FEATURE_KINDS, SPACES, WEIGHTINGS
 
 __all__ = ["TASKS", "COMMON_DEFAULTS", "TaskOption", "TaskSpec", "number_above", "one_of", "whole_number"]
 
@@ -99,6 +99,7 @@ class TaskOption:
         in_config: True if the value changes results: it then travels in ``RunConfig.extra``
             (and so in ``results.json`` and the checkpoint's configuration); False: it is a
             keyword of the task's ``run`` (e.g. how many worker processes).
+        switch: a flag without a value that turns the option on (``parse`` is then unused).
     """
 
     name: str
@@ -107,6 +108,7 @@ class TaskOption:
     in_config: bool
     metavar: str = "X"
     positional: bool = False
+    switch: bool = False
 
     @property
     def flag(self) -> str:
@@ -249,10 +251,11 @@ GYM = TaskSpec(
     # None: derived from the env by torch_pepper.train (latent_dim ceil(d / 2), init_variance
     # from the action range, elites each algorithm's own, max_steps the env's time limit)
     defaults=MappingProxyType(dict(
-        algos="pepper", trials=1, iterations=100, rollouts=20, elites=None, latent_dim=None, init_variance=None,
-        variance_floor=1e-6, env_id=None,
-        # Gymnasium's tasks draw random start states: open-loop time features cannot react to them
-        features="observation", max_steps=None, weighting="reps", temperature=None, space=None,
+        algos=DEFAULT_ALGORITHM, trials=1, iterations=100, rollouts=20, elites=None, latent_dim=None,
+        init_variance=None, variance_floor=1e-6, env_id=None,
+        # train's defaults (names.py)
+        features=DEFAULT_FEATURES, max_steps=None, weighting="reps", temperature=None, space=None,
+        eval_episodes=1, common_starts=False,
     )),
     options=(
         TaskOption("env_id", str, "the Gymnasium env id", in_config=True, metavar="ENV_ID", positional=True),
@@ -261,6 +264,10 @@ GYM = TaskSpec(
                    in_config=True, metavar="F"),
         TaskOption("max_steps", whole_number(1), "T, steps per episode",
                    in_config=True, metavar="T"),
+        TaskOption("eval_episodes", whole_number(1), "episodes per evaluation of a mean policy (its return: their "
+                   "mean)", in_config=True, metavar="N"),
+        TaskOption("common_starts", bool, "common random numbers: an iteration's rollouts start from one seed, "
+                   "the evaluations from fixed seeds", in_config=True, switch=True),
         TaskOption("weighting", one_of(*WEIGHTINGS), "how the EM algorithms weigh rollouts: reps (returns of "
                    "any sign) or topk (the thesis's; rewards >= 0 or --temperature)", in_config=True, metavar="W"),
         TaskOption("temperature", number_above(0.0), "lambda of the reward transform exp(lambda r) of --weighting "
