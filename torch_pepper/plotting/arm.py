@@ -41,6 +41,7 @@ def draw_arm(ax, joint_angles: torch.Tensor, target: torch.Tensor, every: int = 
     cmap = plt.get_cmap("Greys")
     for k, t in enumerate(shown):
         shade = 0.25 + 0.75 * (k / max(len(shown) - 1, 1))
+        first_or_last = k in (0, len(shown) - 1)
         ax.plot(
             pos[t, :, 0].numpy(),
             pos[t, :, 1].numpy(),
@@ -49,20 +50,23 @@ def draw_arm(ax, joint_angles: torch.Tensor, target: torch.Tensor, every: int = 
             markersize=2.5,
             linewidth=1.0,
             zorder=1,
+            label=(f"arm at step {t + 1} ({'light' if k == 0 else 'dark'})" if first_or_last else None),
         )
-    ax.plot(tgt[:, 0].numpy(), tgt[:, 1].numpy(), "-", color="red", linewidth=1.5, label="target", zorder=2)
+    ax.plot(tgt[:, 0].numpy(), tgt[:, 1].numpy(), "-", color="red", linewidth=1.5, label="target ellipse",
+            zorder=2)
     ax.plot(
         pos[:, -1, 0].numpy(),
         pos[:, -1, 1].numpy(),
         "--",
         color="tab:blue",
         linewidth=1.2,
-        label="end-effector",
+        label="end-effector path",
         zorder=3,
     )
     ax.set_aspect("equal")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
+    ax.set_xlabel("x (links)")
+    ax.set_ylabel("y (links)")
+    ax.legend(loc="best", fontsize=8, framealpha=0.85)
     return ax
 
 
@@ -80,6 +84,6 @@ def plot_arm(env, theta: torch.Tensor, path: Path, title: str) -> None:
     fig, ax = pyplot().subplots(figsize=(10, 4.4))
     draw_arm(ax, q.cpu(), ellipse_target(env.num_joints, env.horizon).cpu(), every=5)
     err = td["next", "distance"].mean().item()
-    ax.set_title(f"{title}\nmean end-effector error {err:.3f}")
+    ax.set_title(f"{title}\nmean end-effector distance to the target {err:.3f} links (every 5th step drawn)")
     fig.tight_layout()
     save_figure(fig, path)
