@@ -15,7 +15,7 @@ best improvement each algorithm made.
 Profiles (2 cores, 24 GiB; every installed algorithm, seed 0):
 
 - ``quick``: the arm at 5, 15 and 60 deg^2 (10 trials, 100 iterations), Bukin (10 trials),
-  InvertedPendulum-v5 and Swimmer-v5 (3 trials, 20 and 10 iterations of 20 rollouts).
+  InvertedPendulum-v5 (3 trials, 20 iterations of 20 rollouts).
 - ``full``: the arm (30 trials, 200 iterations), Bukin (10 trials), NAO (10 trials, 30
   iterations), InvertedPendulum-v5 and Swimmer-v5 (10 trials), HalfCheetah-v5 (3 trials,
   100 iterations).
@@ -63,7 +63,6 @@ PROFILES: dict[str, tuple[LeagueTask, ...]] = {
         *(_arm(n, 10, 100, (19, 50, 100)) for n in ARM_VARIANCES),
         LeagueTask("bukin", ("bukin", "--trials", "10"), (100,), score="f"),
         _gym("InvertedPendulum-v5", 3, 20, (10, 20)),
-        _gym("Swimmer-v5", 3, 10, (5, 10)),
     ),
     "full": (
         *(_arm(n, 30, 200, (19, 50, 100, 200)) for n in ARM_VARIANCES),
