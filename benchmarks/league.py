@@ -1,8 +1,9 @@
 """Every algorithm on a suite of tasks: one table (mean +- standard error at each task's
 checkpoints, and the rank) and one picture (each task's normalised score with 95 %
-bootstrap intervals, and the interquartile mean over tasks, as rliable draws them).
+stratified-bootstrap intervals, and their mean over tasks, as rliable draws them).
 
-    python benchmarks/league.py [--profile quick|full] [--algos all] [--tasks arm15,bukin,...] [--out runs/league]
+    python benchmarks/league.py [--profile quick|full] [--algos all] [--tasks arm15,bukin,...]
+                                [--out runs/league]
 
 Each task is one run of the command line into ``OUT/<task>/`` (``results.json`` as every run
 writes it); a task whose run finished is read back, not rerun, so an interrupted league
@@ -132,13 +133,13 @@ def table(tasks: list[LeagueTask], runs: dict[str, dict]) -> tuple[str, dict[str
         finals[task.name] = last
         starts[task.name] = float(np.mean([checkpoint_stats(task, res["algorithms"][a], 0, trials)[0] for a in algos]))
         order = sorted(algos, key=lambda a: -cells[a][-1][0])
-        rank = {a: i + 1 for i, a in enumerate(order)}
+        rank = {a: 1 + sum(cells[b][-1][0] > cells[a][-1][0] for b in algos) for a in algos}  # ties share a rank
         what = {"return": "return", "success": "share of trials succeeding", "f": "-log10 f at the mean"}[task.score]
         lines.append(f"\n**{task.name}** ({what}; mean +- standard error over {trials} trials; rank at the last)\n")
         lines.append("| algorithm | " + " | ".join(f"it. {c}" for c in task.checkpoints) + " | rank |")
         lines.append("|---|" + "---|" * (len(task.checkpoints) + 1))
         for a in order:
-            vals = " | ".join(f"{m:.3g}" + ("" if math.isnan(se) else f" +- {se:.2g}") for m, se in cells[a])
+            vals = " | ".join(f"{m:.4g}" + ("" if math.isnan(se) else f" +- {se:.2g}") for m, se in cells[a])
             lines.append(f"| {a} | {vals} | {rank[a]} |")
     return "\n".join(lines) + "\n", finals, starts
 
@@ -153,22 +154,17 @@ def normalised(finals: dict[str, dict[str, np.ndarray]], starts: dict[str, float
     return out
 
 
-def iqm(x: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50 % (Agarwal et al. 2021, rliable)."""
-    x = np.sort(x)
-    n = len(x)
-    return float(x[n // 4: n - n // 4].mean()) if n >= 4 else float(x.mean())
-
-
-def bootstrap(scores: dict[str, dict[str, np.ndarray]], algo: str, stat, reps: int = 2000, seed: int = 0):
-    """Stratified bootstrap (trials resampled within each task) 95 % interval of ``stat`` over
-    the tasks' pooled normalised scores. Written here rather than taken from rliable, whose
-    pinned ``arch`` dependency does not install on current Pythons; the method is its."""
+def bootstrap(scores: dict[str, dict[str, np.ndarray]], algo: str, reps: int = 2000, seed: int = 0):
+    """The mean over tasks (each task weighted alike, whatever its number of trials) of the
+    algorithm's mean normalised score, with its 95 % stratified-bootstrap interval (trials
+    resampled within each task; Agarwal et al. 2021). Written here rather than taken from
+    rliable, whose pinned ``arch`` dependency does not install on current Pythons; the
+    method is its. Returns ``(point, low, high)``."""
     rng = np.random.default_rng(seed)
     per_task = [scores[t][algo] for t in scores if algo in scores[t]]
-    point = stat(np.concatenate(per_task))
-    draws = [stat(np.concatenate([x[rng.integers(0, len(x), len(x))] for x in per_task])) for _ in range(reps)]
-    return point, np.percentile(draws, 2.5), np.percentile(draws, 97.5)
+    point = float(np.mean([x.mean() for x in per_task]))
+    draws = [np.mean([x[rng.integers(0, len(x), len(x))].mean() for x in per_task]) for _ in range(reps)]
+    return point, float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))
 
 
 def picture(scores: dict[str, dict[str, np.ndarray]], path: Path) -> None:
@@ -178,17 +174,16 @@ def picture(scores: dict[str, dict[str, np.ndarray]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = list(scores)
-    algos = sorted({a for t in tasks for a in scores[t]},
-                   key=lambda a: -bootstrap(scores, a, iqm, reps=200)[0])
+    algos = sorted({a for t in tasks for a in scores[t]}, key=lambda a: -bootstrap(scores, a, reps=1)[0])
     fig, axes = plt.subplots(1, len(tasks) + 1, figsize=(2.1 * (len(tasks) + 1) + 1.5, 0.32 * len(algos) + 1.6),
                              sharey=True)
     y = np.arange(len(algos))[::-1]
-    for ax, name in zip(axes, ["IQM over tasks", *tasks]):
+    for ax, name in zip(axes, ["mean over tasks", *tasks]):
         for yi, a in zip(y, algos):
-            if name == "IQM over tasks":
-                m, lo, hi = bootstrap(scores, a, iqm)
+            if name == "mean over tasks":
+                m, lo, hi = bootstrap(scores, a)
             elif a in scores[name]:
-                m, lo, hi = bootstrap({name: scores[name]}, a, np.mean)
+                m, lo, hi = bootstrap({name: scores[name]}, a)
             else:
                 continue
             colour = "C3" if a.startswith("pepper") else "C0"
@@ -200,8 +195,8 @@ def picture(scores: dict[str, dict[str, np.ndarray]], path: Path) -> None:
         ax.set_xlabel("normalised score")
     axes[0].set_yticks(y, algos)
     fig.suptitle("Every algorithm on every task: mean (tick) and 95 % stratified-bootstrap interval\n"
-                 "0 = the initial policy, 1 = the best algorithm's final mean; left: interquartile mean "
-                 "over tasks", fontsize=9)
+                 "0 = the initial policy, 1 = the best algorithm's final mean; left: the mean over tasks, "
+                 "each task weighted alike", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -249,6 +249,9 @@ def test_registry_entry_and_settings():
                     credit="features")
     assert isinstance(s, PI2Search) and s.credit == "step"  # the per-step cost on such tasks
     assert s.covariance == "average" and ALGORITHMS["pi2"].credit_for("features") == "step"
+    episodic = make_search("pi2", action_dim=1, feature_dim=1, batch_shape=(1,), rollouts=2, elites=None,
+                           init_variance=1.0)
+    assert episodic.credit == "episode" and episodic.covariance == "first"
     theta = s.ask()
     assert theta.shape == (2, 5, 4, 3, 2) and theta.dtype == torch.float32
     assert torch.equal(s.cov, 0.7 * torch.eye(2).expand(2, 5, 3, 2, 2))

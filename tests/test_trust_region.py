@@ -31,8 +31,8 @@ def test_logdet_and_kl_equal_the_dense_distributions():
     dense = W0 @ W0.transpose(-1, -2) + torch.diag_embed(D0)
     assert torch.allclose(F.lowrank_logdet(W0, D0), torch.logdet(dense), atol=1e-12)
     p = M0.shape[-1]
-    per_column = [kl_divergence(LowRankMultivariateNormal(M1[..., j], W1, D1), LowRankMultivariateNormal(M0[..., j], W0, D0))
-                  for j in range(p)]
+    per_column = [kl_divergence(LowRankMultivariateNormal(M1[..., j], W1, D1),
+                                LowRankMultivariateNormal(M0[..., j], W0, D0)) for j in range(p)]
     assert torch.allclose(F.pepper_kl(M1, W1, D1, M0, W0, D0), sum(per_column), atol=1e-10)
     # the action-space metric: the weighted mean over steps of the KL of N(M phi_t, |phi_t|^2 S)
     phi = torch.rand(6, p, generator=g, dtype=F64)

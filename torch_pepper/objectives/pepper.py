@@ -47,9 +47,9 @@ class PePPERLoss(_EMLoss):
     the new search distribution over ``Theta`` stays within ``KL(new || old) <= epsilon`` of
     the old one (in nats per sample: the mean over the batch's steps of the KL between the
     action distributions, or per column of ``Theta`` in parameter space; see
-    :func:`~torch_pepper.functional.pepper_kl`): where the update (after the entropy bound) goes further, it is replaced by
-    the EM update regularised towards the old distribution with the least weight that meets
-    the bound; mean and exploration are governed together. Learners within both bounds keep
+    :func:`~torch_pepper.functional.pepper_kl`): where the update (after the entropy bound)
+    goes further, it is replaced by the EM update regularised towards the old distribution
+    with the least weight that meets the bound; mean and exploration are governed together. Learners within both bounds keep
     the plain update bit for bit; ``None`` (the default) switches a bound off. ``loss_em`` is
     the plain update's objective (its gradient vanishes at a bounded result only where the
     bounds were slack).

@@ -22,7 +22,8 @@ from .em import EMSearch, PePPERSearch
 from .pi2 import PI2Search
 from .pibb import PIBBSearch
 
-__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ALGORITHMS", "PI2_CREDITS", "COMPARISON", "Algorithm", "make_search"]
+__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ALGORITHMS", "PI2_COVARIANCES", "PI2_CREDITS", "COMPARISON",
+           "Algorithm", "make_search"]
 
 #: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): the run's
 #: PePPER (its ``latent_dim``, diagonal noise) with REPS weighting of all rollouts under this
@@ -139,14 +140,20 @@ def _ars(s: SearchSettings) -> Search:
 #: action alone (``"features"``), each step's own cost (``"step"``), the stronger of the two
 #: on the arm at every initial variance (docs/design.md section 7).
 PI2_CREDITS = MappingProxyType({"features": "step"})
+#: PI^2's covariance for each of its credits: the paper's temporal average where every step's
+#: probability rests on that step's own cost, the first step's (the whole episode's
+#: cost-to-go) under episode credit; each the stronger where measured (the arm;
+#: InvertedPendulum-v5), docs/design.md section 7.
+PI2_COVARIANCES = MappingProxyType({"episode": "first", "features": "average", "step": "average"})
 
 
 def _pi2(s: SearchSettings) -> Search:
-    """PI^2-CMA with its paper's eliteness h = 10 over all rollouts and its temporally averaged
-    covariance, credited for the task's credit as :data:`PI2_CREDITS` says; ignores ``elites``
-    and ``temperature``."""
-    return PI2Search(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts,
-                     credit=PI2_CREDITS.get(s.credit, s.credit), variance_floor=s.variance_floor,
+    """PI^2-CMA with its paper's eliteness h = 10 over all rollouts, credited for the task's
+    credit as :data:`PI2_CREDITS` says, its covariance as :data:`PI2_COVARIANCES` says;
+    ignores ``elites`` and ``temperature``."""
+    credit = PI2_CREDITS.get(s.credit, s.credit)
+    return PI2Search(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, credit=credit,
+                     covariance=PI2_COVARIANCES.get(credit, "average"), variance_floor=s.variance_floor,
                      generator=_generator(s))
 
 
