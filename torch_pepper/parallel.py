@@ -215,6 +215,7 @@ def run_task_in_workers(task, cfg, out, algos, workers, make_task, store, partia
     import torch
 
     from .search import ALGORITHMS as REGISTRY
+    from .storage import load_part
 
     hook = task.on_iteration
     plan, parts = store["plan"], store["parts"]
@@ -244,8 +245,7 @@ def run_task_in_workers(task, cfg, out, algos, workers, make_task, store, partia
         finished(algo, entry)
 
     def failed(unit, exc: Exception) -> None:
-        path = part_path(out, *unit)
-        broken(unit[0], torch.load(path, weights_only=False) if path.is_file() else None, exc)
+        broken(unit[0], load_part(part_path(out, *unit)), exc)  # an unreadable part: none, with a warning
 
     run_in_processes(make_task, units, cfg, out, workers=workers, resume=lambda u: partial(*u), finished=done,
                      failed=failed, first=lambda u: not REGISTRY[u[0]].batched, threads=torch.get_num_threads(),
