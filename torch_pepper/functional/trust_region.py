@@ -208,7 +208,7 @@ class _Regularised:
 
     def __init__(self, m: EMMoments, M_new: Tensor, M_old: Tensor, W_old: Tensor, D_old: Tensor, *,
                  centre: float, estep_at_old_mean: bool, isotropic: bool, floor: float) -> None:
-        self.M_new, self.M_old, self.W_old, self.D_old = M_new, M_old, W_old, D_old
+        self.M_new = M_new
         self.centre, self.at_old, self.isotropic, self.floor = centre, estep_at_old_mean, isotropic, floor
         self.ref = _Reference(W_old, D_old)
         G = m.G
