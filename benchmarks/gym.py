@@ -64,7 +64,7 @@ def plain_loop(env_id: str, theta: np.ndarray, loc, scale, steps: int, seed: int
 
 def train_sampling(env_id: str, theta: torch.Tensor, loc, scale, steps: int, seed: int) -> float:
     from torch_pepper.envs import GymFactory
-    from torch_pepper.envs.features import feature_transform
+    from torch_pepper.envs.feature_transforms import feature_transform
     from torch_pepper.envs.rollouts import EnvEpisodes
     from torchrl.envs import TransformedEnv
 
@@ -97,7 +97,7 @@ def collector(env_id: str, theta: torch.Tensor, loc, scale, steps: int, seed: in
     from torchrl.envs import TransformedEnv
 
     from torch_pepper.envs import GymFactory
-    from torch_pepper.envs.features import ObservationFeatures, feature_transform, find_transform
+    from torch_pepper.envs.feature_transforms import ObservationFeatures, feature_transform, find_transform
 
     n = theta.shape[0]
     env = TransformedEnv(GymFactory(env_id)(num_envs=n), feature_transform("observation", max_steps=steps),

@@ -20,7 +20,7 @@ from torch_pepper.envs.arm_kinematics import (
     planar_forward_kinematics,
     planar_joint_positions,
 )
-from torch_pepper.features import GaussianTimeFeatures
+from torch_pepper.modules.time_features import GaussianTimeFeatures
 from torch_pepper.plotting import draw_arm, plot_arm
 
 torch.set_num_threads(1)

@@ -27,7 +27,7 @@ from torch_pepper import (
 )
 from torch_pepper import functional as F
 from torch_pepper.envs import ArmTrackingEnv, episodic_exploration
-from torch_pepper.episodes import split_episodes
+from torch_pepper.envs.episode_split import split_episodes
 from torch_pepper.functional.pepper import (
     EXCITATION_THRESHOLD,
     excited_features,
@@ -387,14 +387,14 @@ def global_rng():
 
 
 def test_each_process_draws_its_own_reproducible_stream(monkeypatch, global_rng):
-    from torch_pepper import policies
+    from torch_pepper.modules import actor as actor_module
 
     pol = small_policy()
     torch.manual_seed(123)
     home = draw(EpisodicActor(pol, generator=torch.Generator().manual_seed(1)))
     assert torch.equal(home, draw(EpisodicActor(pol, seed=1)))  # the builder: the given stream
     actor = EpisodicActor(pol, seed=1)
-    monkeypatch.setattr(policies.os, "getpid", lambda: 10**6)  # "another process"
+    monkeypatch.setattr(actor_module.os, "getpid", lambda: 10**6)  # "another process"
     streams = {}
     for worker_seed in (7, 8, 7):
         torch.manual_seed(worker_seed)  # what collector.set_seed / SeededEnvFactory do in a worker
@@ -408,7 +408,7 @@ def test_each_process_draws_its_own_reproducible_stream(monkeypatch, global_rng)
     torch.manual_seed(123)  # the builder's seed: an unseeded (forked) worker
     with pytest.warns(RuntimeWarning, match="not reproducible"):
         forked = draw(actor)
-    monkeypatch.setattr(policies.os, "getpid", lambda: 10**6 + 1)
+    monkeypatch.setattr(actor_module.os, "getpid", lambda: 10**6 + 1)
     with pytest.warns(RuntimeWarning):
         sibling = draw(actor)
     assert not torch.allclose(forked, sibling)  # the pid keeps them apart
@@ -450,7 +450,7 @@ MULTI_SYNC = textwrap.dedent("""
 
 def test_multi_sync_collector_workers_explore_differently_and_reproducibly(tmp_path, monkeypatch, global_rng):
     """Spawned workers used to die unpickling the actor's generator ('unable to resize file')."""
-    from torch_pepper import policies
+    from torch_pepper.modules import actor as actor_module
 
     script, out = tmp_path / "multi_sync.py", tmp_path / "theta.pt"
     script.write_text(MULTI_SYNC)
@@ -468,7 +468,7 @@ def test_multi_sync_collector_workers_explore_differently_and_reproducibly(tmp_p
     # reproducible: worker 0 drew the stream of (seed 1, its torch seed 7), as any process would
     pol = small_policy()
     actor = EpisodicActor(pol, seed=1)
-    monkeypatch.setattr(policies.os, "getpid", lambda: 10**6)
+    monkeypatch.setattr(actor_module.os, "getpid", lambda: 10**6)
     torch.manual_seed(7)
     assert torch.equal(first[0], pol.sample_theta(4, actor._process_generator()).detach())
 

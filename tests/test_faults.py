@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from torch_pepper import storage
-from torch_pepper.runner import IterationHook, RunConfig, Task, run_task
+from torch_pepper.experiment import storage
+from torch_pepper.experiment.run import IterationHook, RunConfig, Task, run_task
 from torch_pepper.search import CMAESSearch, make_search
-from torch_pepper.storage import LOCK_NAME, TEMP_MARK, FolderInUseError, locked_folder
+from torch_pepper.experiment.storage import LOCK_NAME, TEMP_MARK, FolderInUseError, locked_folder
 from torch_pepper.tasks import TASKS
 from torch_pepper.tasks import arm as arm_task
 from torch_pepper.tasks import bukin as bukin_task

@@ -7,7 +7,7 @@ from torchrl.envs import PendulumEnv
 from torchrl.envs.utils import check_env_specs
 
 from torch_pepper import GaussianTimeFeatures
-from torch_pepper.envs.features import (
+from torch_pepper.envs.feature_transforms import (
     FEATURE_KINDS,
     ObservationFeatures,
     RunningMoments,

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from test_resume import strip_seconds
-from torch_pepper.parallel import merge_trials, part_path
-from torch_pepper.runner import IterationHook, RunConfig, run_task
+from torch_pepper.experiment.workers import merge_trials, part_path
+from torch_pepper.experiment.run import IterationHook, RunConfig, run_task
 from torch_pepper.tasks.arm import FinalMeans, make_task
 
 torch.set_num_threads(1)

@@ -8,7 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torch_pepper.features import GaussianTimeFeatures
+from torch_pepper.modules.time_features import GaussianTimeFeatures
 from torch_pepper.functional import (
     pi2_averaged_probabilities,
     pi2_costs,

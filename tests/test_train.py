@@ -10,7 +10,7 @@ from torchrl.envs import PendulumEnv
 
 from torch_pepper import PePPERLoss, PePPERPolicy, PoWERLoss, PoWERPolicy, train
 from torch_pepper.names import ALGORITHMS
-from torch_pepper.policies import THETA_KEY
+from torch_pepper.modules.policies import THETA_KEY
 
 torch.set_num_threads(1)
 

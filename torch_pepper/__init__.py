@@ -12,16 +12,16 @@ __version__ = _version("torch-pepper")
 
 #: public name -> the module that defines it
 _EXPORTS = {
-    "GaussianTimeFeatures": ".features",
-    "PePPERPolicy": ".policies",
-    "PoWERPolicy": ".policies",
-    "EpisodicActor": ".policies",
-    "LatentDimRule": ".latent",
+    "GaussianTimeFeatures": ".modules.time_features",
+    "PePPERPolicy": ".modules.policies",
+    "PoWERPolicy": ".modules.policies",
+    "EpisodicActor": ".modules.actor",
+    "LatentDimRule": ".modules.latent_dim",
     "PePPERLoss": ".objectives",
     "PoWERLoss": ".objectives",
-    "train": ".training",
-    "load_policy": ".saved",
-    "split_episodes": ".episodes",
+    "train": ".experiment.train",
+    "load_policy": ".modules.saved_policy",
+    "split_episodes": ".envs.episode_split",
 }
 
 __all__ = ["functional", *_EXPORTS]

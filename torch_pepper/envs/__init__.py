@@ -6,10 +6,10 @@ from __future__ import annotations
 from torchrl.data import Unbounded
 from torchrl.envs import Compose, EnvBase, InitTracker, TensorDictPrimer, TransformedEnv
 
-from ..policies import THETA_KEY
+from ..modules.policies import THETA_KEY
 from .arm import ArmTrackingEnv
 from .bukin import BukinEnv, bukin6
-from .features import ObservationFeatures, TimeFeatures, feature_transform, with_features
+from .feature_transforms import ObservationFeatures, TimeFeatures, feature_transform, with_features
 from .gym import GymFactory
 
 __all__ = ["ArmTrackingEnv", "BukinEnv", "GymFactory", "NaoOneLegEnv", "ObservationFeatures", "SeededEnvFactory",

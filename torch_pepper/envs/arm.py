@@ -18,7 +18,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data.tensor_specs import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.common import EnvBase
 
-from ..features import GaussianTimeFeatures
+from ..modules.time_features import GaussianTimeFeatures
 from .arm_kinematics import arm_chain, chain_forward_kinematics, planar_forward_kinematics
 
 __all__ = ["ArmTrackingEnv", "ellipse_target"]
@@ -83,7 +83,7 @@ class ArmTrackingEnv(EnvBase):
         num_joints: ``N``.
         horizon: ``T``.
         num_features, feature_variance, feature_spacing: ``p`` and the
-            :class:`~torch_pepper.features.GaussianTimeFeatures` (first centre at 1).
+            :class:`~torch_pepper.modules.time_features.GaussianTimeFeatures` (first centre at 1).
         batch_size: ``*batch``.
         device: where every tensor lives (default CPU).
         kinematics: ``"closed_form"`` (exact, fast) or ``"pytorch_kinematics"`` (through

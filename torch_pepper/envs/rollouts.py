@@ -11,8 +11,8 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from ..functional import valid_mask
-from ..policies import THETA_KEY
-from .features import ObservationFeatures, RunningMoments, find_transform, statistics
+from ..modules.policies import THETA_KEY
+from .feature_transforms import ObservationFeatures, RunningMoments, find_transform, statistics
 
 __all__ = ["EnvEpisodes", "EnvSetupError", "action_dim", "flat_batch", "innermost"]
 

@@ -9,7 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from .. import functional as F
-from ..policies import PePPERPolicy
+from ..modules.policies import PePPERPolicy
 from .base import _EMLoss
 
 __all__ = ["PePPERLoss"]

@@ -7,7 +7,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from .. import functional as F
-from ..policies import PoWERPolicy
+from ..modules.policies import PoWERPolicy
 from .base import _EMLoss
 
 __all__ = ["PoWERLoss"]
@@ -17,7 +17,7 @@ class PoWERLoss(_EMLoss):
     """PoWER's EM (2.17; Kober & Peters 2011) for every :class:`PoWERPolicy` covariance.
 
     Mean: the basis-weighted update (3.16), as PePPER's. Exploration: the policy's
-    :attr:`~torch_pepper.PoWERPolicy.kind` (:mod:`torch_pepper.covariances`): ``static``
+    :attr:`~torch_pepper.PoWERPolicy.kind` (:mod:`torch_pepper.modules.covariances`): ``static``
     none; ``diagonal``/``full``: ``Sigma_i' = sum_h R_h e_hi e_hi^T / sum_h R_h`` with
     ``e_h = Theta_h - M_old`` (needs ``("exploration", "theta")``), diagonal or full;
     ``joint``: ``S' = sum w r r^T / sum Q`` with ``r = a - M' phi``.

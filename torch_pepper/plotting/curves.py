@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..names import PEERS
-from ..storage import atomic_save
+from ..experiment.storage import atomic_save
 
 #: one colour per algorithm, the same in every figure
 COLORS = {

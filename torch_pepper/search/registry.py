@@ -14,7 +14,7 @@ import torch
 
 from ..names import COMPARISON, missing_extra
 from ..objectives import PePPERLoss, PoWERLoss
-from ..policies import PePPERPolicy, PoWERPolicy
+from ..modules.policies import PePPERPolicy, PoWERPolicy
 from .ars import ARSSearch
 from .base import Search, SearchSettings
 from .cmaes import CMAESSearch

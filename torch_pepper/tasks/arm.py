@@ -15,8 +15,8 @@ import torch
 
 from ..envs.arm import ArmTrackingEnv
 from ..plotting import plot_arm, plot_curves, plot_latent_dims, plot_pairs, results_table
-from ..runner import IterationHook, Task, run_task
-from ..storage import atomic_save
+from ..experiment.run import IterationHook, Task, run_task
+from ..experiment.storage import atomic_save
 
 __all__ = ["make_task", "run"]
 
@@ -68,9 +68,9 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, w
     latent_dim.png if a latent dim changed) in ``out``. The figures and the table are drawn
     after each algorithm (to watch a long run) and all again at the end, also on a resume.
 
-    ``logger``: a torchrl logger of the per-iteration metrics (:mod:`torch_pepper.loggers`), or None.
+    ``logger``: a torchrl logger of the per-iteration metrics (:mod:`torch_pepper.experiment.loggers`), or None.
     ``workers``: processes running the algorithms side by side (the results equal one
-    process's; see :func:`~torch_pepper.runner.run_task`).
+    process's; see :func:`~torch_pepper.experiment.run.run_task`).
     """
     out = Path(out)
     finals = FinalMeans(cfg.iterations, cfg.trials)

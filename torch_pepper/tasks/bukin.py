@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from ..envs.bukin import BUKIN_OPTIMUM, BukinEnv, bukin6
-from ..runner import IterationHook, Task
+from ..experiment.run import IterationHook, Task
 from . import TASKS
 
 #: iterations shown in the Fig. 4.10 panels
@@ -98,11 +98,11 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -
     changed) latent_dim.png in ``out``, all written after the run, also on a resume.
 
     ``cfg.extra["temperature"]`` is lambda (default ``TASKS["bukin"].defaults["temperature"]``).
-    ``logger``: a torchrl logger of the per-iteration metrics (:mod:`torch_pepper.loggers`), or None.
+    ``logger``: a torchrl logger of the per-iteration metrics (:mod:`torch_pepper.experiment.loggers`), or None.
     """
     from pathlib import Path
 
-    from ..runner import run_task
+    from ..experiment.run import run_task
 
     recorder = Fig410Recorder(trial=0, elites=cfg.elites)
     task = make_task(recorder, device=cfg.device)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from ..saved import MeanPolicyActor, load_policy
+from ..modules.saved_policy import MeanPolicyActor, load_policy
 
 #: frames in ``frames.png``
 FRAMES = 8
@@ -28,7 +28,7 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -
     os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders offscreen, without a display
     from ..envs.gym import GymFactory
     from ..plotting import plot_curves
-    from ..training import train
+    from ..experiment.train import train
 
     out, x = Path(out), cfg.extra
     results = train(
@@ -54,7 +54,7 @@ def draw_frames(actor: MeanPolicyActor, path: Path, title: str, frames: int = FR
     """Replay the final evaluation episode of ``actor`` (a :func:`~torch_pepper.load_policy`
     actor of a Gymnasium env: the same seed, so the same return) and save ``frames`` rendered
     frames, evenly spread over the episode (all of them if it is shorter), as one strip."""
-    from ..play import play_episodes
+    from ..cli.play import play_episodes
     from ..plotting.nao import save_pose_grid
 
     (episode,) = play_episodes(actor.env, actor, episodes=1, seed=actor.seed)  # its length, to spread the frames

@@ -9,7 +9,7 @@ from functools import lru_cache
 
 import torch
 
-from torch_pepper.features import GaussianTimeFeatures
+from torch_pepper.modules.time_features import GaussianTimeFeatures
 
 from .urdf import JOINT_NAMES
 

@@ -6,7 +6,7 @@ its own random stream): it runs in a worker exactly as it would in the main proc
 the results equal a run with one process. Each worker checkpoints its unit to
 ``out/checkpoint.<algo>.pt`` (``checkpoint.<algo>.<lo>-<hi>.pt`` for trials ``lo..hi-1``),
 which a resume continues; the main process gathers the finished entries, the task hook's
-state (:meth:`~torch_pepper.runner.IterationHook.merge`) and the progress.
+state (:meth:`~torch_pepper.experiment.run.IterationHook.merge`) and the progress.
 
 Why not torch.multiprocessing's or torchrl's pools: those move tensors between processes
 step by step; here a worker needs nothing but its algorithm's name and returns one
@@ -86,7 +86,7 @@ def _work(make_task, unit: Unit, cfg, out: str, resume: dict | None, parent: int
     """One unit in a worker: its results entry and its task hook's state."""
     import torch
 
-    from .runner import run_algorithm
+    from .run import run_algorithm
     from .storage import atomic_save
 
     algo, trials = unit
@@ -130,7 +130,7 @@ def run_in_processes(
     the order they end).
 
     Args:
-        make_task: a picklable callable returning the :class:`~torch_pepper.runner.Task`
+        make_task: a picklable callable returning the :class:`~torch_pepper.experiment.run.Task`
             (each worker builds its own).
         resume: ``unit -> `` the state to continue it from, or None.
         failed: ``(unit, exception)``, called before a worker's exception is raised here.
@@ -184,7 +184,7 @@ def merge_trials(parts: Sequence[dict]) -> dict[str, Any]:
     them. ``seconds`` is wall time, the slowest range's: the ranges run side by side."""
     import torch
 
-    from .runner import _stats
+    from .run import _stats
 
     entry: dict[str, Any] = {}
     for k in parts[0]["per_trial"]:
@@ -206,7 +206,7 @@ def merge_trials(parts: Sequence[dict]) -> dict[str, Any]:
 
 def run_task_in_workers(task, cfg, out, algos, workers, make_task, store, partial, finished, broken, save, logger,
                         progress) -> None:
-    """:func:`~torch_pepper.runner.run_task`'s algorithms in worker processes (:func:`run_in_processes`).
+    """:func:`~torch_pepper.experiment.run.run_task`'s algorithms in worker processes (:func:`run_in_processes`).
 
     An algorithm whose learners are independent (``Algorithm.batched=False``) is split into
     ``workers`` ranges of trials, unless a one-process run left it part-way (it then goes on
@@ -214,7 +214,7 @@ def run_task_in_workers(task, cfg, out, algos, workers, make_task, store, partia
     """
     import torch
 
-    from .search import ALGORITHMS as REGISTRY
+    from ..search import ALGORITHMS as REGISTRY
     from .storage import load_part
 
     hook = task.on_iteration

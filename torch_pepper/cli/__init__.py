@@ -17,9 +17,9 @@ import sys
 import time
 from pathlib import Path
 
-from .loggers import LOGGERS, check_logger
-from .names import ALGORITHMS, PEERS, installed, missing_extra
-from .tasks import COMMON_DEFAULTS, TASKS, TaskSpec, number_above, whole_number
+from ..experiment.loggers import LOGGERS, check_logger
+from ..names import ALGORITHMS, PEERS, installed, missing_extra
+from ..tasks import COMMON_DEFAULTS, TASKS, TaskSpec, number_above, whole_number
 
 __all__ = ["main", "build_parser"]
 
@@ -173,9 +173,9 @@ def _play(args) -> int:
     stderr (exit 2: no saved policy, an unknown algorithm or trial, an env Gymnasium cannot make)."""
     import torch
 
-    from .envs.rollouts import EnvSetupError
+    from ..envs.rollouts import EnvSetupError
     from .play import play_episodes, save_video
-    from .saved import load_policy
+    from ..modules.saved_policy import load_policy
 
     torch.set_num_threads(1)
     try:
@@ -234,7 +234,7 @@ def _check_writable(folder: Path, flag: str) -> None:
 
 def _resumed_config(args, spec: TaskSpec, given: set[str]) -> dict:
     """The checkpoint's configuration, after refusing another task's run and options that differ."""
-    from .storage import load_checkpoint
+    from ..experiment.storage import load_checkpoint
 
     state = load_checkpoint(args.resume)
     task = state.get("task") or state.get("results", {}).get("task")
@@ -332,10 +332,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from threadpoolctl import threadpool_limits
 
-    from .envs.rollouts import EnvSetupError
-    from .loggers import make_logger
-    from .runner import RunConfig
-    from .storage import FolderInUseError, locked_folder
+    from ..envs.rollouts import EnvSetupError
+    from ..experiment.loggers import make_logger
+    from ..experiment.run import RunConfig
+    from ..experiment.storage import FolderInUseError, locked_folder
 
     torch.set_num_threads(args.threads)
     threadpool_limits(args.threads)  # numpy's BLAS too (pycma's eigendecompositions)

@@ -1,5 +1,5 @@
 """The shared settings of one run (:class:`RunConfig`), checked when made; the runner
-(:mod:`torch_pepper.runner`) and the command line build their runs from it."""
+(:mod:`torch_pepper.experiment.run`) and the command line build their runs from it."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .names import ALGORITHMS, PAIRED, missing_extra
+from ..names import ALGORITHMS, PAIRED, missing_extra
 
 __all__ = ["RunConfig"]
 

@@ -25,7 +25,7 @@ from torch import Tensor
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import CatTensors, Compose, EnvBase, StepCounter, Transform, TransformedEnv
 
-from ..features import GaussianTimeFeatures
+from ..modules.time_features import GaussianTimeFeatures
 from ..names import FEATURE_KINDS
 
 __all__ = ["FEATURE_KINDS", "ObservationFeatures", "RunningMoments", "TimeFeatures", "feature_transform",

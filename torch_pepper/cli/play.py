@@ -12,9 +12,9 @@ from typing import Any
 
 import torch
 
-from .envs.gym import GymFactory
-from .saved import MeanPolicyActor
-from .storage import atomic_save
+from ..envs.gym import GymFactory
+from ..modules.saved_policy import MeanPolicyActor
+from ..experiment.storage import atomic_save
 
 __all__ = ["Episode", "play_episodes", "save_video"]
 

@@ -17,9 +17,9 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from .config import RunConfig
-from .parallel import Throttle, part_path, remove_parts, run_task_in_workers
-from .search import ALGORITHMS as REGISTRY
-from .search import Search, episode_returns, make_search
+from .workers import Throttle, part_path, remove_parts, run_task_in_workers
+from ..search import ALGORITHMS as REGISTRY
+from ..search import Search, episode_returns, make_search
 from .storage import (
     atomic_save,
     atomic_write_json,
@@ -108,7 +108,7 @@ class Task:
         if hook is not None and not all(callable(getattr(hook, m, None)) for m in ("__call__", "state_dict", "load_state_dict")):
             raise TypeError(
                 f"Task.on_iteration must be callable and have state_dict() and load_state_dict() "
-                f"(subclass torch_pepper.runner.IterationHook), got {hook!r}"
+                f"(subclass torch_pepper.experiment.run.IterationHook), got {hook!r}"
             )
 
 
@@ -166,7 +166,7 @@ def run_algorithm(
     ``trials=(start, stop)`` runs only those of ``cfg.trials`` trials, for an algorithm whose
     learners are independent (``Algorithm.batched=False``: learner ``b`` seeded ``s + b``);
     the entry then also holds ``"per_trial"`` (every metric's per-trial values at every
-    iteration), from which :func:`~torch_pepper.parallel.merge_trials` rebuilds the entry of all trials.
+    iteration), from which :func:`~torch_pepper.experiment.workers.merge_trials` rebuilds the entry of all trials.
     """
     from tqdm.auto import tqdm
 
@@ -307,14 +307,14 @@ def run_task(
     finished run that this run has not replaced yet: that record is kept.
 
     ``workers > 1`` runs the algorithms side by side in that many spawned processes
-    (:mod:`torch_pepper.parallel`), with results equal to one process's: ``make_task`` (a
+    (:mod:`torch_pepper.experiment.workers`), with results equal to one process's: ``make_task`` (a
     picklable callable returning this task) builds the task in each worker, a worker
     checkpoints its algorithm to ``out/checkpoint.ALGO.pt`` (a resume with any number of
     workers continues from it), and the task's hook must have
     :meth:`IterationHook.merge`. The logger gets each algorithm's curves when it ends.
 
-    While it runs, ``out`` holds ``run.lock`` (:func:`~torch_pepper.storage.locked_folder`): a
-    second run into ``out`` meanwhile raises :class:`~torch_pepper.storage.FolderInUseError`.
+    While it runs, ``out`` holds ``run.lock`` (:func:`~torch_pepper.experiment.storage.locked_folder`): a
+    second run into ``out`` meanwhile raises :class:`~torch_pepper.experiment.storage.FolderInUseError`.
     """
     cfg.check()
     hook = task.on_iteration

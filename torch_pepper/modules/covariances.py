@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Distribution, Independent, MultivariateNormal, Normal
 
-from . import functional as F
+from .. import functional as F
 
 __all__ = ["PoWERCovariance", "StaticCovariance", "DiagonalCovariance", "FullCovariance",
            "JointCovariance", "power_covariance"]

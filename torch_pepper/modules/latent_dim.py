@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from . import functional as F
+from .. import functional as F
 
 __all__ = ["LatentDimRule", "AutoLatentDim"]
 

@@ -20,7 +20,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from .envs.features import TimeFeatures, flat_observations, observation_features
+from ..envs.feature_transforms import TimeFeatures, flat_observations, observation_features
 
 __all__ = ["POLICIES_FILE", "STEP_KEY", "MeanPolicyActor", "load_policy"]
 

@@ -1,6 +1,6 @@
 """PePPER (and every other algorithm of the registry) on any TorchRL env: :func:`train`.
 
-The env is wrapped with the feature transforms (:mod:`torch_pepper.envs.features`);
+The env is wrapped with the feature transforms (:mod:`torch_pepper.envs.feature_transforms`);
 :class:`~torch_pepper.envs.rollouts.EnvEpisodes` plays a search's parameters ``Theta``
 (``(*B, H, d, p)``, one matrix per rollout) on it, one pass per env batch, and returns the aligned episodes ``[*B, H, T]`` with the steps after each
 episode's end masked (``("next", "done")``); the runner does the rest (iterations,
@@ -20,14 +20,14 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.envs import EnvBase, SerialEnv, StepCounter, TransformedEnv
 
-from .envs.features import (FEATURE_KINDS, ObservationFeatures, TimeFeatures, feature_transform, find_transform,
+from ..envs.feature_transforms import (FEATURE_KINDS, ObservationFeatures, TimeFeatures, feature_transform, find_transform,
                             statistics)
-from .envs.rollouts import EnvEpisodes, EnvSetupError, action_dim, flat_batch, innermost
-from .functional import valid_mask
-from .names import DEFAULT_ALGORITHM, DEFAULT_FEATURES, SPACES, missing_extra
-from .objectives.weighting import make_weighting
-from .runner import IterationHook, RunConfig, Task, run_task
-from .search.registry import ADAPTIVE_EPSILON
+from ..envs.rollouts import EnvEpisodes, EnvSetupError, action_dim, flat_batch, innermost
+from ..functional import valid_mask
+from ..names import DEFAULT_ALGORITHM, DEFAULT_FEATURES, SPACES, missing_extra
+from ..objectives.weighting import make_weighting
+from .run import IterationHook, RunConfig, Task, run_task
+from ..search.registry import ADAPTIVE_EPSILON
 from .storage import atomic_save, locked_folder
 
 __all__ = ["default_init_variance", "train"]
@@ -261,7 +261,7 @@ def train(
         EnvSetupError: (a ``ValueError``, :mod:`torch_pepper.envs.rollouts`) the env cannot be
             trained on as given -- Gymnasium cannot make it, its actions are discrete, it has no
             time limit and ``max_steps`` is None, ... -- found before anything is written.
-        FolderInUseError: (a ``RuntimeError``, :mod:`torch_pepper.storage`) another live run
+        FolderInUseError: (a ``RuntimeError``, :mod:`torch_pepper.experiment.storage`) another live run
             is writing in ``out``.
     """
     if features not in FEATURE_KINDS:
