@@ -23,7 +23,7 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from torch_pepper.names import COMPARISON
-from torch_pepper.experiment.run import RunConfig, run_task
+from torch_pepper.experiment import RunConfig, run_task
 from torch_pepper.tasks import ARM
 from torch_pepper.tasks.arm import FinalMeans, make_task
 

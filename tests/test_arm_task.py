@@ -6,7 +6,7 @@ import json
 import torch
 
 from torch_pepper.cli import main
-from torch_pepper.experiment.run import RunConfig, run_task
+from torch_pepper.experiment import RunConfig, run_task
 from torch_pepper.search import CMAESSearch
 from torch_pepper.tasks.arm import make_task
 

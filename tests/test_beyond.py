@@ -8,7 +8,7 @@ from tensordict import TensorDict
 
 from torch_pepper import PePPERLoss, PePPERPolicy, PoWERLoss, PoWERPolicy
 from torch_pepper import functional as F
-from torch_pepper.experiment.run import RunConfig, run_task
+from torch_pepper.experiment import RunConfig, run_task
 from torch_pepper.tasks.arm import make_task
 
 torch.set_num_threads(1)

@@ -54,7 +54,7 @@ def test_bukin_auto_latent_dim_falls_to_one_on_the_ridge(tmp_path):
 
 def test_each_search_says_its_principal_direction(tmp_path):
     """PePPER: W's first column; CMA-ES: its covariance's top eigenvector; PoWER: none."""
-    from torch_pepper.experiment.run import RunConfig, run_task
+    from torch_pepper.experiment import RunConfig, run_task
     from torch_pepper.tasks.bukin import Fig410Recorder, make_task
 
     recorder = Fig410Recorder(trial=0, elites=5)

@@ -17,7 +17,7 @@ from torch_pepper import names
 from torch_pepper.experiment import loggers
 from torch_pepper.cli import build_parser, main
 from torch_pepper.envs.bukin import BukinEnv
-from torch_pepper.experiment.run import RunConfig
+from torch_pepper.experiment import RunConfig
 from torch_pepper.tasks import TASKS
 
 torch.set_num_threads(1)
@@ -363,7 +363,7 @@ def test_tensorboard_logger(tmp_path):
 
 def test_a_setting_the_library_refuses_is_one_line_too(tmp_path, capsys, monkeypatch):
     """RunConfig's own checks stand behind the parser's: their ValueError is one line, exit 2."""
-    from torch_pepper.experiment.run import RunConfig
+    from torch_pepper.experiment import RunConfig
 
     def refuse(self):
         raise ValueError("trials must be >= 1\n  (a refused setting)")

@@ -25,7 +25,7 @@ def starts(td) -> torch.Tensor:
 
 
 def test_the_evaluation_is_the_mean_over_its_episodes(tmp_path):
-    from torch_pepper.cli.play import play_episodes
+    from torch_pepper.envs.playback import play_episodes
 
     res = train(GymFactory("Pendulum-v1"), "pepper", "observation", iterations=2, rollouts=4, max_steps=20,
                 eval_episodes=3, out=tmp_path, progress=False)

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from torch_pepper.experiment import storage
-from torch_pepper.experiment.run import IterationHook, RunConfig, Task, run_task
+from torch_pepper.experiment import IterationHook, RunConfig, Task, run_task
 from torch_pepper.search import CMAESSearch, make_search
 from torch_pepper.experiment.storage import LOCK_NAME, TEMP_MARK, FolderInUseError, locked_folder
 from torch_pepper.tasks import TASKS

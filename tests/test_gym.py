@@ -95,7 +95,7 @@ def test_frames_and_play_replay_the_best_trials_final_episode(tmp_path, capsys):
     from PIL import Image
 
     from torch_pepper import load_policy
-    from torch_pepper.cli.play import play_episodes
+    from torch_pepper.envs.playback import play_episodes
     from torch_pepper.tasks.gym import draw_frames
 
     out = tmp_path / "pendulum"

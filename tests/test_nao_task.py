@@ -12,7 +12,7 @@ import torch
 
 from torch_pepper.cli import main
 from torch_pepper.envs.nao import LIFT_HEIGHT, SUCCESS_SECONDS, NaoRolloutPool, succeeded
-from torch_pepper.experiment.run import RunConfig
+from torch_pepper.experiment import RunConfig
 from torch_pepper.search import episode_returns, make_search
 from torch_pepper.tasks import TASKS
 from torch_pepper.tasks import nao as nao_task

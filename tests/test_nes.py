@@ -219,7 +219,7 @@ def test_with_evotorch_all_lists_them():
 
 
 def test_resuming_a_run_of_snes_without_evotorch_is_one_line(no_evotorch, capsys, tmp_path):
-    from torch_pepper.experiment.run import RunConfig
+    from torch_pepper.experiment import RunConfig
 
     with pytest.raises(ValueError) as exc:
         RunConfig(algos=["pepper", "snes"], trials=1, iterations=1, rollouts=4, elites=2, latent_dim=1,

@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from test_resume import strip_seconds
-from torch_pepper.experiment.workers import merge_trials, part_path
-from torch_pepper.experiment.run import IterationHook, RunConfig, run_task
+from torch_pepper.experiment import merge_trials
+from torch_pepper.experiment.storage import part_path
+from torch_pepper.experiment import IterationHook, RunConfig, run_task
 from torch_pepper.tasks.arm import FinalMeans, make_task
 
 torch.set_num_threads(1)

@@ -11,7 +11,7 @@ import time
 import pytest
 import torch
 
-from torch_pepper.experiment.run import IterationHook, RunConfig, run_task
+from torch_pepper.experiment import IterationHook, RunConfig, run_task
 from torch_pepper.experiment.storage import atomic_write_json, load_checkpoint
 from torch_pepper.tasks.arm import make_task
 

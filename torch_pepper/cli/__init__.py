@@ -19,6 +19,7 @@ from pathlib import Path
 
 from ..experiment.loggers import LOGGERS, check_logger
 from ..names import ALGORITHMS, PEERS, installed, missing_extra
+from .play import PLAY, add_play, play
 from ..tasks import COMMON_DEFAULTS, TASKS, TaskSpec, number_above, whole_number
 
 __all__ = ["main", "build_parser"]
@@ -143,60 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join([*TASKS, PLAY]) + "}")
     for spec in TASKS.values():
         _add_task(sub, spec)
-    _add_play(sub)
+    add_play(sub)
     return parser
-
-
-#: The command that plays a saved run's policy.
-PLAY = "play"
-
-#: ``play --render``: the most frames of an episode in the GIF (every k-th step beyond).
-GIF_FRAMES = 250
-
-
-def _add_play(sub) -> None:
-    text = "evaluate or render the saved mean policy of a gym run (its policies.pt)"
-    p = sub.add_parser(PLAY, help=text, description=text + "; episode i is seeded S + i.")
-    p.add_argument("folder", type=Path, metavar="DIR", help="the run's folder (its --out)")
-    p.add_argument("--algorithm", metavar="A", help="which of the run's algorithms (default: its first)")
-    p.add_argument("--trial", type=whole_number(0), metavar="N", help="which trial's policy (default: the best)")
-    p.add_argument("--episodes", type=whole_number(1), default=1, metavar="N", help="episodes to play (default: 1)")
-    p.add_argument("--seed", type=whole_number(0), metavar="S",
-                   help="seed of the first episode (default: that of the run's final evaluation of the policy)")
-    p.add_argument("--render", action="store_true",
-                   help="also write the episodes' frames as an animated GIF, DIR/play.gif (DIR/play_A.gif with "
-                   "--algorithm A; MuJoCo renders offscreen)")
-
-
-def _play(args) -> int:
-    """``torch-pepper play``: one line per episode and the mean return (exit 0), or one line on
-    stderr (exit 2: no saved policy, an unknown algorithm or trial, an env Gymnasium cannot make)."""
-    import torch
-
-    from ..envs.rollouts import EnvSetupError
-    from .play import play_episodes, save_video
-    from ..modules.saved_policy import load_policy
-
-    torch.set_num_threads(1)
-    try:
-        actor = load_policy(args.folder, args.algorithm, trial=args.trial)
-        seed = actor.seed if args.seed is None else args.seed
-        # a GIF of at most GIF_FRAMES frames per episode
-        every = math.ceil(actor.max_steps / GIF_FRAMES)
-        played = play_episodes(actor.env, actor, episodes=args.episodes, seed=seed,
-                               frames_at=range(0, actor.max_steps, every) if args.render else None)
-    except (ValueError, EnvSetupError) as exc:
-        print(f"{PROG}: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
-    for i, e in enumerate(played):
-        print(f"episode {i + 1} (seed {e.seed}): return {e.total:.6g} over {e.length} steps")
-    print(f"mean return over {len(played)} episode{'s' * (len(played) > 1)}: "
-          f"{sum(e.total for e in played) / len(played):.6g}")
-    if args.render:
-        name = "play.gif" if args.algorithm is None else f"play_{args.algorithm}.gif"
-        path = save_video(args.folder / name, [f for e in played for f in e.frames.values()], played[0].fps / every)
-        print(f"frames in {path}")
-    return 0
 
 
 def _check_algos(text: str) -> list[str]:
@@ -318,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         if args.command == PLAY:
-            return _play(args)
+            return play(args)
         args, spec, config = _prepare(args)
         _check_device(config["device"])
     except SystemExit as exc:  # --help, --version
@@ -334,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from ..envs.rollouts import EnvSetupError
     from ..experiment.loggers import make_logger
-    from ..experiment.run import RunConfig
+    from ..experiment import RunConfig
     from ..experiment.storage import FolderInUseError, locked_folder
 
     torch.set_num_threads(args.threads)

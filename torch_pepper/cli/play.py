@@ -1,80 +1,65 @@
-"""``torch-pepper play DIR``: a saved run's mean policy (:func:`torch_pepper.load_policy`)
-played on its Gymnasium env, evaluated or rendered; :func:`play_episodes` does the playing
-(``torch-pepper gym``'s ``frames.png`` too)."""
+"""``torch-pepper play DIR``: evaluate or render the saved mean policy of a gym run. Its
+parser is built without torch; :func:`play` imports what it needs when it runs."""
 
 from __future__ import annotations
 
-import os
-from collections.abc import Container, Sequence
-from dataclasses import dataclass, field
+import math
+import sys
 from pathlib import Path
-from typing import Any
 
-import torch
+from ..tasks import whole_number
 
-from ..envs.gym import GymFactory
-from ..modules.saved_policy import MeanPolicyActor
-from ..experiment.storage import atomic_save
+__all__ = ["GIF_FRAMES", "PLAY", "add_play", "play"]
 
-__all__ = ["Episode", "play_episodes", "save_video"]
+PROG = "torch-pepper"
 
+#: The command that plays a saved run's policy.
+PLAY = "play"
 
-@dataclass
-class Episode:
-    """One played episode: its return, its length in steps, its seed and, when rendered, its
-    frames ``{t: (H, W, 3) uint8}`` (frame ``t`` shows the state action ``t`` saw) at the
-    env's ``fps`` (its ``render_fps``)."""
-
-    total: float
-    length: int
-    seed: int
-    frames: dict[int, Any] = field(default_factory=dict)
-    fps: float = 30.0
+#: ``play --render``: the most frames of an episode in the GIF (every k-th step beyond).
+GIF_FRAMES = 250
 
 
-@torch.no_grad()
-def play_episodes(env_id: str, actor: MeanPolicyActor, *, episodes: int, seed: int,
-                  frames_at: Container[int] | None = None) -> list[Episode]:
-    """Play ``actor`` for ``episodes`` episodes of at most ``actor.max_steps`` steps on a fresh
-    one-copy ``GymFactory(env_id)`` each (the env ``torch-pepper gym`` trains on), seeded
-    ``seed``, ``seed + 1``, ...; with ``frames_at`` (the steps to keep, e.g. ``range(0, T, 4)``),
-    MuJoCo renders offscreen (``MUJOCO_GL=egl`` unless set) and those steps' frames are kept."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    make = GymFactory(env_id, **({} if frames_at is None else {"render_mode": "rgb_array"}))
-    played = []
-    for i in range(episodes):
-        env = make(num_envs=1)
-        frames: dict[int, Any] = {}
-        step = 0
-
-        def keep(_env=None, td=None) -> None:  # at the start, then as torchrl's rollout callback after each step
-            nonlocal step
-            # after the step that ended the episode the vector env shows the next one's start
-            ended = td is not None and bool(td.get("done").any())
-            if frames_at is not None and step in frames_at and not ended:
-                frames[step] = env._env.render()[0]
-            step += 1
-
-        try:
-            env.set_seed(seed + i)
-            start = env.reset()
-            keep()
-            td = env.rollout(actor.max_steps, actor, auto_reset=False, tensordict=start, callback=keep)
-            fps = env._env.metadata.get("render_fps", 30)
-        finally:
-            env.close()
-        played.append(Episode(float(td.get(("next", "reward")).double().sum()), td.shape[-1], seed + i, frames, fps))
-    return played
+def add_play(sub) -> None:
+    text = "evaluate or render the saved mean policy of a gym run (its policies.pt)"
+    p = sub.add_parser(PLAY, help=text, description=text + "; episode i is seeded S + i.")
+    p.add_argument("folder", type=Path, metavar="DIR", help="the run's folder (its --out)")
+    p.add_argument("--algorithm", metavar="A", help="which of the run's algorithms (default: its first)")
+    p.add_argument("--trial", type=whole_number(0), metavar="N", help="which trial's policy (default: the best)")
+    p.add_argument("--episodes", type=whole_number(1), default=1, metavar="N", help="episodes to play (default: 1)")
+    p.add_argument("--seed", type=whole_number(0), metavar="S",
+                   help="seed of the first episode (default: that of the run's final evaluation of the policy)")
+    p.add_argument("--render", action="store_true",
+                   help="also write the episodes' frames as an animated GIF, DIR/play.gif (DIR/play_A.gif with "
+                   "--algorithm A; MuJoCo renders offscreen)")
 
 
-def save_video(path: Path, frames: Sequence, fps: float) -> Path:
-    """Write ``frames`` (``(H, W, 3)`` uint8 each) as an animated GIF at ``fps`` frames per
-    second (atomically); returns ``path``."""
-    from PIL import Image
+def play(args) -> int:
+    """``torch-pepper play``: one line per episode and the mean return (exit 0), or one line on
+    stderr (exit 2: no saved policy, an unknown algorithm or trial, an env Gymnasium cannot make)."""
+    import torch
 
-    if not frames:
-        raise ValueError("save_video needs at least one frame")
-    images = [Image.fromarray(f) for f in frames]
-    atomic_save(lambda tmp: images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                                           duration=round(1000 / fps), loop=0), path)
-    return Path(path)
+    from ..envs.rollouts import EnvSetupError
+    from ..envs.playback import play_episodes, save_video
+    from ..modules.saved_policy import load_policy
+
+    torch.set_num_threads(1)
+    try:
+        actor = load_policy(args.folder, args.algorithm, trial=args.trial)
+        seed = actor.seed if args.seed is None else args.seed
+        # a GIF of at most GIF_FRAMES frames per episode
+        every = math.ceil(actor.max_steps / GIF_FRAMES)
+        played = play_episodes(actor.env, actor, episodes=args.episodes, seed=seed,
+                               frames_at=range(0, actor.max_steps, every) if args.render else None)
+    except (ValueError, EnvSetupError) as exc:
+        print(f"{PROG}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    for i, e in enumerate(played):
+        print(f"episode {i + 1} (seed {e.seed}): return {e.total:.6g} over {e.length} steps")
+    print(f"mean return over {len(played)} episode{'s' * (len(played) > 1)}: "
+          f"{sum(e.total for e in played) / len(played):.6g}")
+    if args.render:
+        name = "play.gif" if args.algorithm is None else f"play_{args.algorithm}.gif"
+        path = save_video(args.folder / name, [f for e in played for f in e.frames.values()], played[0].fps / every)
+        print(f"frames in {path}")
+    return 0

@@ -9,13 +9,15 @@ import json
 import math
 import os
 import tempfile
+import time
 import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["LOCK_NAME", "TEMP_MARK", "FolderInUseError", "atomic_save", "atomic_write_json", "holds_finished_run",
-           "load_checkpoint", "load_part", "locked_folder", "remove_temporaries", "save_broken_run"]
+__all__ = ["LOCK_NAME", "TEMP_MARK", "FolderInUseError", "Throttle", "atomic_save", "atomic_write_json",
+           "holds_finished_run", "load_checkpoint", "load_part", "locked_folder", "part_path", "remove_parts",
+           "remove_temporaries", "save_broken_run"]
 
 #: Marks the name of a file being written by :func:`atomic_save`: ``<stem>.tmp-XXXXXXXX<suffix>``
 #: (the suffix kept, for writers that choose the format by it). A killed run leaves it behind.
@@ -200,6 +202,37 @@ def load_checkpoint(out: Path) -> dict:
     if not (isinstance(state, dict) and isinstance(state.get("config"), dict)):
         raise ValueError(f"{path} is not a run's checkpoint, so {out} cannot be resumed: start a new run")
     return state
+
+
+class Throttle:
+    """Calls ``write(payload)`` at most every ``every`` seconds, and spends at most ~10 % of
+    the time in it (``every=0``: always); ``force`` writes regardless."""
+
+    def __init__(self, every: float, write: Callable[[Any], None]) -> None:
+        self.every, self.write = every, write
+        self.last, self.cost = time.monotonic(), 0.0
+
+    def __call__(self, payload: Any, force: bool = False) -> None:
+        wait = self.every and max(self.every, 10 * self.cost)
+        if not force and time.monotonic() - self.last < wait:
+            return
+        t0 = time.monotonic()
+        self.write(payload)
+        self.last = time.monotonic()
+        self.cost = self.last - t0
+
+
+def part_path(out: Path, algo: str, trials: tuple[int, int] | None = None) -> Path:
+    """Where a worker checkpoints ``algo`` (its ``trials`` range ``lo..hi-1``) while it runs:
+    ``out/checkpoint.<algo>.pt`` or ``out/checkpoint.<algo>.<lo>-<hi>.pt``."""
+    tail = "" if trials is None else f".{trials[0]}-{trials[1]}"
+    return Path(out) / f"checkpoint.{algo}{tail}.pt"
+
+
+def remove_parts(out: Path, algo: str) -> None:
+    """Remove every worker checkpoint of ``algo`` in ``out``."""
+    for path in [part_path(out, algo), *Path(out).glob(f"checkpoint.{algo}.*-*.pt")]:
+        path.unlink(missing_ok=True)
 
 
 def load_part(path: Path) -> dict | None:

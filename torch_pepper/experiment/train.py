@@ -2,62 +2,134 @@
 
 The env is wrapped with the feature transforms (:mod:`torch_pepper.envs.feature_transforms`);
 :class:`~torch_pepper.envs.rollouts.EnvEpisodes` plays a search's parameters ``Theta``
-(``(*B, H, d, p)``, one matrix per rollout) on it, one pass per env batch, and returns the aligned episodes ``[*B, H, T]`` with the steps after each
-episode's end masked (``("next", "done")``); the runner does the rest (iterations,
-evaluation of the mean policy, ``results.json``, checkpoints and resume, progress, logging).
+(``(*B, H, d, p)``, one matrix per rollout) on it, one pass per env batch, and returns the
+aligned episodes ``[*B, H, T]`` with the steps after each episode's end masked
+(``("next", "done")``); the runner does the rest (iterations, evaluation of the mean policy,
+``results.json``, checkpoints and resume, progress, logging).
 """
 
 from __future__ import annotations
 
-import inspect
+import dataclasses
 import math
 import tempfile
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
 from torch import Tensor
-from torchrl.envs import EnvBase, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs import EnvBase, TransformedEnv
 
-from ..envs.feature_transforms import (FEATURE_KINDS, ObservationFeatures, TimeFeatures, feature_transform, find_transform,
-                            statistics)
-from ..envs.rollouts import EnvEpisodes, EnvSetupError, action_dim, flat_batch, innermost
+from ..envs.building import build_envs, default_init_variance, env_name, episode_length, mean_square_norm, probe_length
+from ..envs.feature_transforms import FEATURE_KINDS, TimeFeatures, feature_transform, find_transform, statistics
+from ..envs.rollouts import EnvEpisodes, EnvSetupError, action_dim, flat_batch
 from ..functional import valid_mask
 from ..names import DEFAULT_ALGORITHM, DEFAULT_FEATURES, SPACES, missing_extra
 from ..objectives.weighting import make_weighting
-from .run import IterationHook, RunConfig, Task, run_task
 from ..search.registry import ADAPTIVE_EPSILON
+from .config import RunConfig
+from .run import run_task
 from .storage import atomic_save, locked_folder
+from .task import IterationHook, Task
 
-__all__ = ["default_init_variance", "train"]
-
-#: The initial exploration's action standard deviation, as a fraction of each action
-#: dimension's half range (of 1 for unbounded actions): 0.5, a quarter of the range, as
-#: pycma advises for CMA-ES's sigma0 (a quarter of the search domain's width). See
-#: :func:`default_init_variance`.
-ACTION_SPREAD = 0.5
+__all__ = ["TrainConfig", "train"]
 
 
-def _gym_spec(env: EnvBase):
-    """The Gymnasium ``EnvSpec`` behind a torchrl Gym wrapper (or its vector env), else None."""
-    gym_env = getattr(innermost(env), "_env", None)
-    return getattr(gym_env, "spec", None) or getattr(getattr(gym_env, "envs", [None])[0], "spec", None)
+@dataclass
+class TrainConfig:
+    """The settings of :func:`train`, checked before any env is built.
 
+    Attributes:
+        algorithm: a name of :data:`torch_pepper.names.ALGORITHMS`, or several; default
+            ``pepper-adaptive``, the recommended one (``torch-pepper gym``'s default too).
+        features: ``"observation"`` (the default, as for ``torch-pepper gym``: feedback, a
+            linear policy of the normalised state), ``"time"`` (open loop: a movement over
+            the episode), ``"time+observation"``.
+        iterations, rollouts, trials, seed: as on the command line (``trials`` independent
+            learners, batched).
+        elites: how many of the best rollouts an update uses; None: each algorithm's own
+            default (REPS: all; top-k: half; CMA-ES: pycma's ``popsize // 2``).
+        max_steps: ``T``; default the env's own time limit (a ``StepCounter`` or a Gymnasium
+            ``max_episode_steps``), or with time features alone, for an env without one, the
+            length of a probe episode of zero actions (with a warning; an env whose probe does
+            not end within :data:`~torch_pepper.envs.building.PROBE_STEPS` steps is refused).
+            Episodes end at ``T`` or earlier, when the env says done.
+        eval_episodes: episodes per evaluation of a mean policy; its return and length are
+            their means.
+        common_starts: common random numbers for envs with random starts: the rollouts of an
+            iteration all start from one seed, a new one each iteration, and the evaluation's
+            episodes from the same fixed seeds every time (a Gymnasium env under torchrl's
+            ``GymWrapper`` only; see :class:`~torch_pepper.envs.rollouts.EnvEpisodes`).
+        num_features, observation_keys: of the feature transforms
+            (:func:`~torch_pepper.envs.feature_transform`).
+        latent_dim: PePPER's ``n``; default ``ceil(d / 2)``.
+        init_variance: ``s0`` per parameter; default
+            :func:`~torch_pepper.envs.building.default_init_variance` (the first actions'
+            standard deviation is a quarter of the action range).
+        weighting: ``"reps"`` (default: episode-based REPS, KL bound 1, returns of any sign
+            and scale, no setting to choose) or ``"topk"`` (the thesis's: the best rollouts
+            by reward-to-go; the rewards must be ``>= 0``, or pass ``temperature=lambda`` for
+            the exponential transform ``exp(lambda (r - max r))``). ``pepper-adaptive`` and
+            CMA-ES keep their own weighting.
+        space: where the EM algorithms fit their exploration: ``"parameter"`` (each rollout's
+            ``Theta``; the default with observation features, which differ from rollout to
+            rollout) or ``"action"`` (every step's action, the thesis's; the default with time
+            features alone, which every rollout shares).
+        variance_floor, estep, device, checkpoint_every: as on the command line.
+    """
 
-def _episode_length(env: EnvBase) -> int | None:
-    """The env's own time limit: a ``StepCounter``'s ``max_steps`` in its transforms, or a
-    Gymnasium env's ``max_episode_steps``; None if it has neither."""
-    counter = find_transform(env, StepCounter)
-    if counter is not None and counter.max_steps is not None:
-        return int(counter.max_steps)
-    steps = getattr(_gym_spec(env), "max_episode_steps", None)
-    return int(steps) if steps else None
+    algorithm: str | Sequence[str] = DEFAULT_ALGORITHM
+    features: str = DEFAULT_FEATURES
+    iterations: int = 100
+    rollouts: int = 20
+    elites: int | None = None
+    trials: int = 1
+    seed: int = 0
+    max_steps: int | None = None
+    eval_episodes: int = 1
+    common_starts: bool = False
+    num_features: int | None = None
+    observation_keys: Sequence | None = None
+    latent_dim: int | str | None = None
+    init_variance: float | None = None
+    weighting: str = "reps"
+    temperature: float | None = None
+    space: str | None = None
+    variance_floor: float = 1e-6
+    estep: str = "new-mean"
+    device: str = "cpu"
+    checkpoint_every: float = 2.0
 
+    def __post_init__(self) -> None:
+        if self.features not in FEATURE_KINDS:
+            raise ValueError(f"features must be one of {', '.join(FEATURE_KINDS)}, got {self.features!r}")
+        # the losses' own checks, before any env is built
+        make_weighting(self.weighting, temperature=self.temperature, epsilon=ADAPTIVE_EPSILON, credit="episode")
+        if self.space is None:
+            self.space = "parameter" if "observation" in self.features else "action"
+        if self.space not in SPACES:
+            raise ValueError(f"space must be one of {', '.join(SPACES)}, got {self.space!r}")
+        missing = missing_extra(self.algos)  # snes, pgpe without the [peers] extra: say so before any env is built
+        if missing:
+            raise ValueError(missing)
+        for what in ("trials", "rollouts"):
+            value = getattr(self, what)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{what} must be a whole number >= 1, got {value!r}")
 
-def _env_name(env: EnvBase) -> str:
-    """The Gymnasium id, or the class name of the innermost env."""
-    return getattr(_gym_spec(env), "id", None) or type(innermost(env)).__name__
+    @property
+    def algos(self) -> list[str]:
+        return [self.algorithm] if isinstance(self.algorithm, str) else list(self.algorithm)
+
+    @classmethod
+    def from_run_config(cls, cfg: RunConfig) -> TrainConfig:
+        """The settings of a command-line run: ``cfg``'s shared ones and those of its
+        ``extra`` that are train's (``features``, ``max_steps``, ``weighting``, ...)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        shared = {k: v for k, v in dataclasses.asdict(cfg).items() if k in names}
+        return cls(algorithm=list(cfg.algos), **shared, **{k: v for k, v in cfg.extra.items() if k in names})
 
 
 class _EnvState(IterationHook):
@@ -86,118 +158,24 @@ class _EnvState(IterationHook):
         self.policies = state["policies"]
 
 
-def default_init_variance(phi_square: float, bounds: tuple[Tensor, Tensor] | None) -> float:
-    """``s0`` such that the first rollouts' actions spread a quarter of the action range:
-    ``s0 |phi|^2 = (ACTION_SPREAD * half range)^2``, the half range's root mean square over
-    the action dims (1 for unbounded actions), ``phi_square`` the features' mean ``|phi|^2``.
-
-    >>> default_init_variance(5.0, (torch.tensor([-3.0]), torch.tensor([3.0])))
-    0.45
-    """
-    half = 1.0 if bounds is None else float(((bounds[1] - bounds[0]) / 2).pow(2).mean().sqrt())
-    return (ACTION_SPREAD * half) ** 2 / phi_square
-
-
-def _mean_square_norm(time: TimeFeatures | None, obs: ObservationFeatures | None) -> float:
-    """Mean ``|phi|^2`` of the features: the time features' over ``1..T``, one per
-    normalised observation dim (unit variance), one for the constant."""
-    total = 0.0
-    if time is not None:
-        phi = time.basis(torch.arange(1, time.max_steps + 1))
-        total += float((phi * phi).sum(-1).mean())
-    if obs is not None:
-        total += obs.num_features
-    return total
-
-
-#: The longest probe episode :func:`train` plays to find the episode length of time features.
-PROBE_STEPS = 10_000
-
-
-def _probe_length(make_env: Callable[..., EnvBase]) -> int:
-    """The length of one episode of zero actions on a fresh env (its first row to end), with a
-    ``UserWarning`` that says so: the ``T`` of time features for an env that ends every
-    episode after a fixed number of steps but declares no time limit. An
-    :class:`EnvSetupError` naming ``max_steps`` if it has not ended after :data:`PROBE_STEPS`."""
-    import warnings
-
-    env = _make(make_env, 1) if _takes_num_envs(make_env) else _make(make_env)
-    try:
-        zero = env.action_spec.zero()
-        td = env.rollout(PROBE_STEPS, lambda td: td.set("action", zero), break_when_any_done=True)
-    finally:
-        env.close(raise_if_closed=False)
-    if not bool(td.get(("next", "done"))[..., -1, :].any()):  # td [*B, steps]: the last step ended it
-        raise EnvSetupError(f"the env has no time limit of its own, and an episode of zero actions did not end "
-                            f"within {PROBE_STEPS} steps", "max_steps", "T (the episode length)")
-    T = int(td.shape[-1])
-    warnings.warn(f"the env declares no time limit; an episode of zero actions ended after {T} steps, so the time "
-                  f"features cover T = {T} steps (pass max_steps to choose T)", UserWarning, stacklevel=3)
-    return T
-
-
-def _takes_num_envs(make_env: Callable[..., EnvBase]) -> bool:
-    try:
-        return "num_envs" in inspect.signature(make_env).parameters
-    except (TypeError, ValueError):  # a builtin or C callable: no signature to read
-        return False
-
-
-def _make(make_env: Callable[..., EnvBase], num_envs: int | None = None) -> EnvBase:
-    env = make_env() if num_envs is None else make_env(num_envs=num_envs)
-    if not isinstance(env, EnvBase):
-        raise TypeError("make_env() must return a torchrl EnvBase (e.g. torchrl.envs.GymEnv(...)), "
-                        f"got {type(env).__name__}")
-    return env
-
-
-def _build_envs(make_env: Callable[..., EnvBase], trials: int, rollouts: int) -> tuple[EnvBase, EnvBase, EnvBase]:
-    """The rollout env, the evaluation env (possibly the same) and the first env made (to read
-    the env's name and time limit from): batched as asked where ``make_env`` takes
-    ``num_envs``, else as it comes (an unbatched env: ``SerialEnv`` copies)."""
-    if _takes_num_envs(make_env):
-        env = _make(make_env, trials * rollouts)
-        return env, (env if trials == trials * rollouts else _make(make_env, trials)), env
-    env = _make(make_env)
-    if env.batch_size:
-        return env, env, env  # the evaluation pads its rows to the env's batch
-    copies = SerialEnv(rollouts, make_env) if rollouts > 1 else env
-    evaluation = env if trials == 1 else SerialEnv(trials, make_env)
-    return copies, evaluation, env
-
-
 def train(
     make_env: Callable[..., EnvBase],
-    algorithm: str | Sequence[str] = DEFAULT_ALGORITHM,
-    features: str = DEFAULT_FEATURES,
+    algorithm: str | Sequence[str] | None = None,
+    features: str | None = None,
     *,
-    iterations: int = 100,
-    rollouts: int = 20,
-    elites: int | None = None,
-    trials: int = 1,
-    seed: int = 0,
+    config: TrainConfig | None = None,
     out: str | Path | None = None,
-    max_steps: int | None = None,
-    eval_episodes: int = 1,
-    common_starts: bool = False,
-    num_features: int | None = None,
-    observation_keys: Sequence | None = None,
-    latent_dim: int | str | None = None,
-    init_variance: float | None = None,
-    weighting: str = "reps",
-    temperature: float | None = None,
-    space: str | None = None,
-    variance_floor: float = 1e-6,
-    estep: str = "new-mean",
-    device: str = "cpu",
     resume: bool = False,
     progress: bool = True,
     logger=None,
-    checkpoint_every: float = 2.0,
     extra: dict | None = None,
     name: str | None = None,
+    **settings,
 ) -> dict:
     """Learn a policy ``a_t = Theta phi_t`` on the env ``make_env()`` returns.
+
+    The settings are a :class:`TrainConfig`, given whole (``config=``) or as its keywords
+    (``train(make_env, "pepper", "time", iterations=50, rollouts=20)``), not both.
 
     Args:
         make_env: returns a torchrl ``EnvBase`` with continuous actions ``(*batch, d)`` (or
@@ -208,46 +186,13 @@ def train(
             at a time, and the evaluation pads its ``trials`` rows to ``n``). If ``make_env``
             takes a ``num_envs`` keyword, it is asked for ``trials x rollouts`` rows for the
             rollouts (one pass per iteration) and ``trials`` for the evaluation.
-        algorithm: a name of :data:`torch_pepper.names.ALGORITHMS`, or several; default
-            ``pepper-adaptive``, the recommended one (``torch-pepper gym``'s default too).
-        features: ``"observation"`` (the default, as for ``torch-pepper gym``: feedback, a
-            linear policy of the normalised state), ``"time"`` (open loop: a movement over
-            the episode), ``"time+observation"``.
-        iterations, rollouts, trials, seed: as on the command line (``trials`` independent
-            learners, batched).
-        elites: how many of the best rollouts an update uses; None: each algorithm's own
-            default (REPS: all; top-k: half; CMA-ES: pycma's ``popsize // 2``).
+        algorithm, features: :class:`TrainConfig`'s, positionally.
         out: folder of ``results.json``, ``checkpoint.pt`` and ``policies.pt`` (each
             algorithm's final mean policies ``(trials, d, p)`` with their observation
             statistics and feature layout: :func:`torch_pepper.load_policy` makes an actor
             of one); None: nothing is kept on disk.
-        max_steps: ``T``; default the env's own time limit (a ``StepCounter`` or a Gymnasium
-            ``max_episode_steps``), or with time features alone, for an env without one, the
-            length of a probe episode of zero actions (with a warning; an env whose probe does
-            not end within :data:`PROBE_STEPS` steps is refused). Episodes end at ``T`` or
-            earlier, when the env says done.
-        eval_episodes: episodes per evaluation of a mean policy; its return and length are
-            their means.
-        common_starts: common random numbers for envs with random starts: the rollouts of an
-            iteration all start from one seed, a new one each iteration, and the evaluation's
-            episodes from the same fixed seeds every time (a Gymnasium env under torchrl's
-            ``GymWrapper`` only; see :class:`~torch_pepper.envs.rollouts.EnvEpisodes`).
-        num_features, observation_keys: of the feature transforms
-            (:func:`~torch_pepper.envs.feature_transform`).
-        latent_dim: PePPER's ``n``; default ``ceil(d / 2)``.
-        init_variance: ``s0`` per parameter; default :func:`default_init_variance` (the
-            first actions' standard deviation is a quarter of the action range).
-        weighting: ``"reps"`` (default: episode-based REPS, KL bound 1, returns of any sign
-            and scale, no setting to choose) or ``"topk"`` (the thesis's: the best rollouts
-            by reward-to-go; the rewards must be ``>= 0``, or pass ``temperature=lambda`` for
-            the exponential transform ``exp(lambda (r - max r))``). ``pepper-adaptive`` and
-            CMA-ES keep their own weighting.
-        space: where the EM algorithms fit their exploration: ``"parameter"`` (each rollout's
-            ``Theta``; the default with observation features, which differ from rollout to
-            rollout) or ``"action"`` (every step's action, the thesis's; the default with time
-            features alone, which every rollout shares).
         resume: continue the run in ``out`` (same settings).
-        progress, logger, checkpoint_every, device, variance_floor, estep: as on the command line.
+        progress, logger: as on the command line.
         extra: more entries for the run's configuration (``results.json``'s ``"config"``).
         name: ``results.json``'s ``"task"`` (a resume checks it); default the env's name
             (its Gymnasium id, or its class name).
@@ -264,81 +209,83 @@ def train(
         FolderInUseError: (a ``RuntimeError``, :mod:`torch_pepper.experiment.storage`) another live run
             is writing in ``out``.
     """
-    if features not in FEATURE_KINDS:
-        raise ValueError(f"features must be one of {', '.join(FEATURE_KINDS)}, got {features!r}")
-    # the losses' own checks, before any env is built
-    make_weighting(weighting, temperature=temperature, epsilon=ADAPTIVE_EPSILON, credit="episode")
-    space = ("parameter" if "observation" in features else "action") if space is None else space
-    if space not in SPACES:
-        raise ValueError(f"space must be one of {', '.join(SPACES)}, got {space!r}")
-    algos = [algorithm] if isinstance(algorithm, str) else list(algorithm)
-    missing = missing_extra(algos)  # snes, pgpe without the [peers] extra: say so before any env is built
-    if missing:
-        raise ValueError(missing)
-    for what, value in (("trials", trials), ("rollouts", rollouts)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{what} must be a whole number >= 1, got {value!r}")
-    env, eval_base, first = _build_envs(make_env, trials, rollouts)
+    positional = {k: v for k, v in (("algorithm", algorithm), ("features", features)) if v is not None}
+    if config is None:
+        config = TrainConfig(**positional, **settings)
+    elif positional or settings:
+        raise ValueError(f"train takes its settings as config= or as keywords, not both: drop "
+                         f"{', '.join([*positional, *settings])} or put them into the TrainConfig")
+    env, eval_base, first = build_envs(make_env, config.trials, config.rollouts)
     try:
-        T = max_steps if max_steps is not None else _episode_length(first)
-        if T is None and features == "time":
-            T = _probe_length(make_env)
-        if T is None:
-            raise EnvSetupError("the env has no time limit of its own", "max_steps", "T (the episode length)")
-        if isinstance(T, bool) or not isinstance(T, int) or T < 1:
-            raise ValueError(f"max_steps must be a whole number >= 1, got {T!r}")
-        env_name = _env_name(first)
-        for e in (env, eval_base):
-            flat_batch(e)  # refuses more than one batch dim
-        # the passes stop at T themselves: a StepCounter is needed only for the time features
-        transform = dict(max_steps=T if "time" in features else None, num_features=num_features,
-                         observation_keys=observation_keys)
-        rollout_env = TransformedEnv(env, feature_transform(features, **transform), auto_unwrap=False)
-        eval_env = rollout_env if eval_base is env else TransformedEnv(
-            eval_base, feature_transform(features, **transform), auto_unwrap=False)
-        action_spec = rollout_env.action_spec
-        if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
-            raise EnvSetupError(f"train needs continuous actions; {env_name} has {type(action_spec).__name__} "
-                                f"actions of dtype {action_spec.dtype}")
-        d = action_dim(rollout_env)
-        p = rollout_env.observation_spec["features"].shape[-1]
-        episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=trials, seed=seed,
-                               eval_episodes=eval_episodes, common_starts=common_starts)
-        obs = episodes.observation["rollout"]
-        time = find_transform(rollout_env, TimeFeatures)
-        if init_variance is None:
-            init_variance = default_init_variance(_mean_square_norm(time, obs), episodes.bounds)
-        latent_dim = math.ceil(d / 2) if latent_dim is None else latent_dim
-        cfg = RunConfig(
-            algos=algos, trials=trials, iterations=iterations, rollouts=rollouts, elites=elites, latent_dim=latent_dim,
-            init_variance=init_variance, seed=seed, device=device, variance_floor=variance_floor,
-            checkpoint_every=checkpoint_every, estep=estep,
-            extra={"env": env_name, "features": features, "max_steps": T, "feature_dim": p, "weighting": weighting,
-                   "temperature": temperature, "space": space, "eval_episodes": eval_episodes,
-                   "common_starts": common_starts, **(extra or {})},
-        )
-        if isinstance(cfg.latent_dim, int) and cfg.latent_dim > d:
-            raise EnvSetupError(f"latent_dim {cfg.latent_dim} exceeds the env's {d} action dims; give 1 to {d} or "
-                                "'auto'")
-        hook = _EnvState(episodes)
-        task = Task(name=name or env_name, env=episodes, action_dim=d, feature_dim=p, metrics=_metrics,
-                    temperature=temperature, on_iteration=hook, dtype=torch.float64, weighting=weighting, space=space)
+        task, cfg, layout = _env_task(make_env, env, eval_base, first, config, name, extra)
         with tempfile.TemporaryDirectory(prefix="torch-pepper-") as scratch:
             folder = Path(scratch if out is None else out)
             with locked_folder(folder):  # policies.pt too
                 results = run_task(task, cfg, folder, progress=progress, logger=logger, resume=resume)
                 if out is not None:
-                    layout = dict(features=features, max_steps=T, env=env_name,
-                                  num_features=None if time is None else time.num_features,
-                                  observation_keys=None if obs is None else list(obs.in_keys),
-                                  action_shape=tuple(action_spec.shape[len(env.batch_size):]),
-                                  action_dtype=action_spec.dtype, bounds=episodes.bounds)
-                    policies = {a: dict(v, **layout) for a, v in hook.policies.items()}
+                    policies = {a: dict(v, **layout) for a, v in task.on_iteration.policies.items()}
                     atomic_save(lambda path: torch.save(policies, path), folder / "policies.pt")
         return results
     finally:
         for e in {id(x): x for x in (env, eval_base, first)}.values():
             e.close(raise_if_closed=False)
+
+
+def _episode_steps(make_env: Callable[..., EnvBase], first: EnvBase, config: TrainConfig) -> int:
+    """``T``: ``max_steps``, the env's own time limit, or (time features alone) a probe's."""
+    T = config.max_steps if config.max_steps is not None else episode_length(first)
+    if T is None and config.features == "time":
+        T = probe_length(make_env)
+    if T is None:
+        raise EnvSetupError("the env has no time limit of its own", "max_steps", "T (the episode length)")
+    if isinstance(T, bool) or not isinstance(T, int) or T < 1:
+        raise ValueError(f"max_steps must be a whole number >= 1, got {T!r}")
+    return T
+
+
+def _env_task(make_env, env: EnvBase, eval_base: EnvBase, first: EnvBase, config: TrainConfig, name: str | None,
+              extra: dict | None) -> tuple[Task, RunConfig, dict]:
+    """The task of the envs, the run's configuration, and the feature layout that
+    ``policies.pt`` records beside each mean policy."""
+    c = config
+    T, label = _episode_steps(make_env, first, c), env_name(first)
+    for e in (env, eval_base):
+        flat_batch(e)  # refuses more than one batch dim
+    # the passes stop at T themselves: a StepCounter is needed only for the time features
+    transform = dict(max_steps=T if "time" in c.features else None, num_features=c.num_features,
+                     observation_keys=c.observation_keys)
+    rollout_env = TransformedEnv(env, feature_transform(c.features, **transform), auto_unwrap=False)
+    eval_env = rollout_env if eval_base is env else TransformedEnv(
+        eval_base, feature_transform(c.features, **transform), auto_unwrap=False)
+    action_spec = rollout_env.action_spec
+    if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
+        raise EnvSetupError(f"train needs continuous actions; {label} has {type(action_spec).__name__} "
+                            f"actions of dtype {action_spec.dtype}")
+    d, p = action_dim(rollout_env), rollout_env.observation_spec["features"].shape[-1]
+    episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=c.trials, seed=c.seed,
+                           eval_episodes=c.eval_episodes, common_starts=c.common_starts)
+    obs, time = episodes.observation["rollout"], find_transform(rollout_env, TimeFeatures)
+    init_variance = c.init_variance
+    if init_variance is None:
+        init_variance = default_init_variance(mean_square_norm(time, obs), episodes.bounds)
+    cfg = RunConfig(
+        algos=c.algos, trials=c.trials, iterations=c.iterations, rollouts=c.rollouts, elites=c.elites,
+        latent_dim=math.ceil(d / 2) if c.latent_dim is None else c.latent_dim, init_variance=init_variance,
+        seed=c.seed, device=c.device, variance_floor=c.variance_floor, checkpoint_every=c.checkpoint_every,
+        estep=c.estep, extra={"env": label, "features": c.features, "max_steps": T, "feature_dim": p,
+                              "weighting": c.weighting, "temperature": c.temperature, "space": c.space,
+                              "eval_episodes": c.eval_episodes, "common_starts": c.common_starts, **(extra or {})},
+    )
+    if isinstance(cfg.latent_dim, int) and cfg.latent_dim > d:
+        raise EnvSetupError(f"latent_dim {cfg.latent_dim} exceeds the env's {d} action dims; give 1 to {d} or 'auto'")
+    task = Task(name=name or label, env=episodes, action_dim=d, feature_dim=p, metrics=_metrics,
+                temperature=c.temperature, on_iteration=_EnvState(episodes), dtype=torch.float64,
+                weighting=c.weighting, space=c.space)
+    layout = dict(features=c.features, max_steps=T, env=label, num_features=None if time is None else time.num_features,
+                  observation_keys=None if obs is None else list(obs.in_keys),
+                  action_shape=tuple(action_spec.shape[len(env.batch_size):]), action_dtype=action_spec.dtype,
+                  bounds=episodes.bounds)
+    return task, cfg, layout
 
 
 def _metrics(td: TensorDictBase, search) -> dict[str, Tensor]:

@@ -15,7 +15,7 @@ import torch
 
 from ..envs.arm import ArmTrackingEnv
 from ..plotting import plot_arm, plot_curves, plot_latent_dims, plot_pairs, results_table
-from ..experiment.run import IterationHook, Task, run_task
+from ..experiment import IterationHook, Task, run_task
 from ..experiment.storage import atomic_save
 
 __all__ = ["make_task", "run"]

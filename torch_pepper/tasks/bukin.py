@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from ..envs.bukin import BUKIN_OPTIMUM, BukinEnv, bukin6
-from ..experiment.run import IterationHook, Task
+from ..experiment import IterationHook, Task
 from . import TASKS
 
 #: iterations shown in the Fig. 4.10 panels
@@ -102,7 +102,7 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -
     """
     from pathlib import Path
 
-    from ..experiment.run import run_task
+    from ..experiment import run_task
 
     recorder = Fig410Recorder(trial=0, elites=cfg.elites)
     task = make_task(recorder, device=cfg.device)

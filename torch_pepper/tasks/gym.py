@@ -22,28 +22,21 @@ FRAMES = 8
 def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -> dict:
     """Train every algorithm of ``cfg`` on ``cfg.extra["env_id"]``; see the module docstring.
 
-    ``cfg.extra``: ``env_id``, ``features``, ``max_steps``, ``weighting``, ``temperature``,
-    ``space`` (None: derived, see :func:`torch_pepper.train`), ``eval_episodes``, ``common_starts``.
+    ``cfg.extra``: ``env_id`` and :class:`~torch_pepper.experiment.train.TrainConfig`'s own
+    settings (``features``, ``max_steps``, ``weighting``, ``temperature``, ``space``, ...).
     """
     os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders offscreen, without a display
     from ..envs.gym import GymFactory
+    from ..experiment.train import TrainConfig, train
     from ..plotting import plot_curves
-    from ..experiment.train import train
 
-    out, x = Path(out), cfg.extra
-    results = train(
-        GymFactory(x["env_id"]), cfg.algos, x["features"], iterations=cfg.iterations, rollouts=cfg.rollouts,
-        elites=cfg.elites, trials=cfg.trials, seed=cfg.seed, out=out, max_steps=x["max_steps"],
-        latent_dim=cfg.latent_dim, init_variance=cfg.init_variance, weighting=x["weighting"],
-        temperature=x["temperature"], space=x["space"], eval_episodes=x["eval_episodes"],
-        common_starts=x["common_starts"], variance_floor=cfg.variance_floor, estep=cfg.estep,
-        device=cfg.device, resume=resume, progress=progress, logger=logger, checkpoint_every=cfg.checkpoint_every,
-        extra={"env_id": x["env_id"]}, name="gym",
-    )
+    out, env_id = Path(out), cfg.extra["env_id"]
+    results = train(GymFactory(env_id), config=TrainConfig.from_run_config(cfg), out=out, resume=resume,
+                    progress=progress, logger=logger, extra={"env_id": env_id}, name="gym")
     plot_curves(results, out / "curves.png", ylabel="return of the mean policy")
     algo = next(iter(results["algorithms"]))
     try:
-        draw_frames(load_policy(out, algo), out / "frames.png", title=f"{x['env_id']}: {algo}")
+        draw_frames(load_policy(out, algo), out / "frames.png", title=f"{env_id}: {algo}")
     except Exception as exc:  # no OpenGL, an env without rgb_array: the figure is an extra
         print(f"torch-pepper: no frames.png ({type(exc).__name__}: {' '.join(str(exc).split())[:200]})",
               file=sys.stderr)
@@ -54,7 +47,7 @@ def draw_frames(actor: MeanPolicyActor, path: Path, title: str, frames: int = FR
     """Replay the final evaluation episode of ``actor`` (a :func:`~torch_pepper.load_policy`
     actor of a Gymnasium env: the same seed, so the same return) and save ``frames`` rendered
     frames, evenly spread over the episode (all of them if it is shorter), as one strip."""
-    from ..cli.play import play_episodes
+    from ..envs.playback import play_episodes
     from ..plotting.nao import save_pose_grid
 
     (episode,) = play_episodes(actor.env, actor, episodes=1, seed=actor.seed)  # its length, to spread the frames

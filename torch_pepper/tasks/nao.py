@@ -41,7 +41,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from ..envs.nao import JOINT_NAMES, NUM_FEATURES, NaoOneLegEnv, NaoRolloutPool, NaoSimSettings, succeeded
 from ..plotting.nao import FIRST_ITERATIONS, GRID_ITERATIONS, plot_pose_figures, plot_successes
-from ..experiment.run import IterationHook, Task, run_task
+from ..experiment import IterationHook, Task, run_task
 from ..experiment.storage import atomic_write_json
 
 __all__ = ["NaoEpisodes", "PoseRecorder", "make_task", "metrics", "run", "success_counts", "successes"]

@@ -1,0 +1,80 @@
+"""A saved run's mean policy (:func:`torch_pepper.load_policy`) played on its Gymnasium env,
+its return and, if asked, its frames (:func:`play_episodes`): what ``torch-pepper play`` and
+``torch-pepper gym``'s ``frames.png`` show."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Container, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..envs.gym import GymFactory
+from ..modules.saved_policy import MeanPolicyActor
+from ..experiment.storage import atomic_save
+
+__all__ = ["Episode", "play_episodes", "save_video"]
+
+
+@dataclass
+class Episode:
+    """One played episode: its return, its length in steps, its seed and, when rendered, its
+    frames ``{t: (H, W, 3) uint8}`` (frame ``t`` shows the state action ``t`` saw) at the
+    env's ``fps`` (its ``render_fps``)."""
+
+    total: float
+    length: int
+    seed: int
+    frames: dict[int, Any] = field(default_factory=dict)
+    fps: float = 30.0
+
+
+@torch.no_grad()
+def play_episodes(env_id: str, actor: MeanPolicyActor, *, episodes: int, seed: int,
+                  frames_at: Container[int] | None = None) -> list[Episode]:
+    """Play ``actor`` for ``episodes`` episodes of at most ``actor.max_steps`` steps on a fresh
+    one-copy ``GymFactory(env_id)`` each (the env ``torch-pepper gym`` trains on), seeded
+    ``seed``, ``seed + 1``, ...; with ``frames_at`` (the steps to keep, e.g. ``range(0, T, 4)``),
+    MuJoCo renders offscreen (``MUJOCO_GL=egl`` unless set) and those steps' frames are kept."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    make = GymFactory(env_id, **({} if frames_at is None else {"render_mode": "rgb_array"}))
+    played = []
+    for i in range(episodes):
+        env = make(num_envs=1)
+        frames: dict[int, Any] = {}
+        step = 0
+
+        def keep(_env=None, td=None) -> None:  # at the start, then as torchrl's rollout callback after each step
+            nonlocal step
+            # after the step that ended the episode the vector env shows the next one's start
+            ended = td is not None and bool(td.get("done").any())
+            if frames_at is not None and step in frames_at and not ended:
+                frames[step] = env._env.render()[0]
+            step += 1
+
+        try:
+            env.set_seed(seed + i)
+            start = env.reset()
+            keep()
+            td = env.rollout(actor.max_steps, actor, auto_reset=False, tensordict=start, callback=keep)
+            fps = env._env.metadata.get("render_fps", 30)
+        finally:
+            env.close()
+        played.append(Episode(float(td.get(("next", "reward")).double().sum()), td.shape[-1], seed + i, frames, fps))
+    return played
+
+
+def save_video(path: Path, frames: Sequence, fps: float) -> Path:
+    """Write ``frames`` (``(H, W, 3)`` uint8 each) as an animated GIF at ``fps`` frames per
+    second (atomically); returns ``path``."""
+    from PIL import Image
+
+    if not frames:
+        raise ValueError("save_video needs at least one frame")
+    images = [Image.fromarray(f) for f in frames]
+    atomic_save(lambda tmp: images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                                           duration=round(1000 / fps), loop=0), path)
+    return Path(path)
