@@ -6,8 +6,8 @@ step's joint angles alone). The credit is a property of the weighting, not of Pe
 ``PoWERLoss`` takes it too. This script runs, on the same arm and with the same evaluations:
 
 - ``pepper-adaptive`` (REPS, feature credit, c = 0.5, n = 11; :func:`make_search`),
-- ``power-joint`` with the same REPS feature credit (beyond DESIGN's top-k baseline),
-- ``power-joint`` as DESIGN runs it (top 25, reward-to-go),
+- ``power-joint`` with the same REPS feature credit (beyond the thesis's top-k baseline),
+- ``power-joint`` as the arm command runs it (top 25, reward-to-go),
 
 and prints the mean return of the mean policy over the trials at iterations 19/50/100/200.
 
@@ -49,7 +49,7 @@ def main() -> None:
     searches = {
         "pepper-adaptive": make_search("pepper-adaptive", elites=25, latent_dim=11, credit="features", **common),
         "power-joint, REPS feature credit": power_joint_reps(),
-        "power-joint (DESIGN: top 25)": make_search("power-joint", elites=25, **common),
+        "power-joint (top 25)": make_search("power-joint", elites=25, **common),
     }
     print(f"s0 = {args.init_variance / (math.pi / 180) ** 2:.1f} deg^2, {args.trials} trials; "
           f"mean return at iterations {CHECKPOINTS}")

@@ -30,7 +30,7 @@ ALGORITHMS = (
     "pgpe",
 )
 
-#: The seven algorithms of the thesis's comparison (DESIGN), run by ``torch-pepper arm``.
+#: The seven algorithms of the thesis's comparison, run by ``torch-pepper arm``.
 COMPARISON = ALGORITHMS[:7]
 
 #: The methods a robot-learning user would pick instead (``--algos peers``).

@@ -27,7 +27,7 @@ def _number(name: str, value, *, positive: bool) -> None:
 
 @dataclass
 class RunConfig:
-    """The shared settings of one run (DESIGN's command-line options), checked when made and
+    """The shared settings of one run (the command line's options), checked when made and
     again when a run starts (:meth:`check`).
 
     ``elites=None``: each algorithm's own default (see :func:`~torch_pepper.search.make_search`).

@@ -16,18 +16,37 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 from .config import RunConfig
+from .pool import ProcessPool
 from .results import log_entry, merge_trials
 from .storage import Throttle, atomic_save, load_part, part_path
+from .task import Task
 
-if TYPE_CHECKING:
-    from .pool import ProcessPool
-    from .run import Run
-    from .task import Task
+__all__ = ["AlgorithmUnit", "RunRecord", "run_in_workers", "split_trials"]
 
-__all__ = ["AlgorithmUnit", "run_in_workers", "split_trials"]
+
+class RunRecord(Protocol):
+    """What :func:`run_in_workers` needs of the run it works for (a
+    :class:`~torch_pepper.experiment.Run`): its settings, the split of its algorithms into
+    units (``plan``: algorithm -> trial ranges; ``parts``: algorithm -> the finished ranges'
+    entries), where each unit stopped, and what to do when one ends or fails."""
+
+    task: Task
+    cfg: RunConfig
+    out: Path
+    logger: Any
+    plan: dict
+    parts: dict
+
+    def partial(self, algo: str, trials: tuple[int, int] | None = None) -> dict | None: ...
+
+    def save(self, current: dict | None, force: bool = False) -> None: ...
+
+    def finished(self, algo: str, entry: dict) -> None: ...
+
+    def broken(self, algo: str, current: dict | None, exc: Exception) -> None: ...
 
 
 def split_trials(trials: int, parts: int) -> list[tuple[int, int]]:
@@ -75,7 +94,7 @@ class AlgorithmUnit:
         return entry, None if hook is None else hook.state_dict()
 
 
-def run_in_workers(run: Run, algos: list[str], make_task: Callable[[], Task], pool: ProcessPool, *,
+def run_in_workers(run: RunRecord, algos: list[str], make_task: Callable[[], Task], pool: ProcessPool, *,
                    progress: bool = True) -> None:
     """The ``algos`` of ``run`` as units in ``pool``, each finished algorithm handed to
     ``run.finished`` as it ends.

@@ -1,4 +1,5 @@
-"""PePPER's EM loss (Alg. 1 and 2): ``em_step`` is the whole update in about 20 lines."""
+"""PePPER's EM loss (Alg. 1 and 2): ``em_step`` is the whole update: the four
+closed-form steps of :mod:`torch_pepper.functional.pepper`, then the optional step controls."""
 
 from __future__ import annotations
 

@@ -190,20 +190,12 @@ NAO = TaskSpec(
         # directions; with 20 rollouts and 5 elites per update, n must stay well below the
         # 25 samples that estimate W.
         latent_dim=5,
-        # s0 = 0.01 rad^2 per parameter (0.1 rad = 5.7 deg standard deviation), half in W,
-        # half in D (the policy's fixed split). Measured on 4 trials (seed 0, before the
-        # reward's 6 cm cap), fraction of the first iteration's 20 rollouts that fell and
-        # successes after 5 iterations: s0 = 0.01: 38 %, 0/4 (2/4 at iteration 7); 0.03:
-        # 85 %, 1/4; and with reward variants (top_weight 0.5, partly head weight 0.25 and a
-        # 0.003 floor) 0.02: 70 %, 1/4; 0.015: 61 %, 0/4 (2/4 at iteration 4, 0/4 at 7: mean
-        # policies falling) -- a larger s0 sometimes lifts sooner but leaves few non-falling
-        # rollouts to learn from and a mean policy on the edge of balance (mean policies
-        # that fell: up to 2/4). The scripted lift needs offsets of 0.25-0.7 rad, a few
-        # standard deviations of s0 = 0.01.
+        # s0 = 0.01 rad^2 per parameter (0.1 rad = 5.7 deg standard deviation), half in W, half
+        # in D: about a third of the first rollouts fall, so enough stand to learn from, and the
+        # scripted lift's offsets (0.25-0.7 rad) are a few standard deviations away (the values
+        # tried and what they gave: docs/design.md, "NAO").
         init_variance=0.01,
-        # rad^2: a numerical floor only. EM did not collapse the exploration here (the mean
-        # variance per parameter settles at ~0.006 rad^2 after a few iterations with
-        # s0 = 0.01), so a floor that binds was not needed.
+        # rad^2: a numerical floor only (EM does not collapse NAO's exploration)
         variance_floor=1e-6,
         workers=2,
     )),

@@ -1,6 +1,6 @@
 """Sec. 4.1: the 26-joint planar arm tracking an ellipse; Fig. 4.1, 4.3 and 4.4.
 
-Protocol (DESIGN, the thesis): 26 joints, 50 steps, 19 Gaussian features (variance 3,
+Protocol (the thesis's): 26 joints, 50 steps, 19 Gaussian features (variance 3,
 spacing 3), 50 rollouts, the 25 best, 200 iterations, n = 11, 30 trials, every algorithm
 starting from M = 0 (all joints at zero) with the same initial exploration, 15 deg^2 per
 parameter. The reward is ``exp(-distance)`` per step (Eq. 4.2), so a return is at most 50.

@@ -1,6 +1,6 @@
 """Sec. 4.3: PePPER on the sixth Bukin function, and the Fig. 4.10 picture.
 
-Setup (DESIGN): d = 2, p = 1, phi = 1, T = 1; 20 samples, 5 best, 100 iterations, n = 1,
+Setup (the thesis's): d = 2, p = 1, phi = 1, T = 1; 20 samples, 5 best, 100 iterations, n = 1,
 10 trials; each trial's initial mean uniform in x in [-15, -5], y in [-3, 3].
 
 The documented choices beyond the thesis -- the reward's ``lambda = 0.01``, ``s0 = 4`` and

@@ -119,7 +119,7 @@ class NaoEpisodes:
 
 
 def metrics(td: TensorDictBase, search) -> dict[str, torch.Tensor]:
-    """Per-trial metrics of the mean policy's episode ``[*B, 1, T]`` (DESIGN's nao keys).
+    """Per-trial metrics of the mean policy's episode ``[*B, 1, T]`` (the nao keys of ``results.json``, docs/design.md).
 
     ``left_foot_height`` (m, lowest point of the left sole above the ground at the end of the
     hold; at the fall for a faller), ``head_height`` (m), ``fallen`` (0/1) and
