@@ -61,7 +61,7 @@ def test_equal_returns_leave_the_mean_unchanged():
 
 def test_ask_gives_antithetic_pairs():
     mean0 = torch.randn(2, 3, 4, dtype=torch.float64)
-    search = ARSSearch(mean0, init_variance=0.09, rollouts=10, generator=torch.Generator().manual_seed(5))
+    search = ARSSearch(mean0, init_variance=0.09, rollouts=10, seed=5)
     theta = search.ask()
     assert theta.shape == (2, 10, 3, 4)
     delta = torch.randn(2, 5, 3, 4, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
@@ -74,9 +74,9 @@ def test_top_b_keeps_only_the_good_direction():
     # returns where only direction 2 of N = 4 is informative: r+ = 10, r- = -10; the others tie at 0
     N, d, p = 4, 2, 3
     search = ARSSearch(torch.zeros(d, p, dtype=torch.float64), init_variance=1.0, rollouts=2 * N, top=1,
-                       step_size=1.0, generator=torch.Generator().manual_seed(1))
+                       step_size=1.0, seed=1)
     search.ask()
-    delta = search._delta.clone()
+    delta = search._pending.clone()
     rp, rm = torch.zeros(N, dtype=torch.float64), torch.zeros(N, dtype=torch.float64)
     rp[2], rm[2] = 10.0, -10.0
     search.tell(one_step_td(torch.cat([rp, rm])))
@@ -84,7 +84,7 @@ def test_top_b_keeps_only_the_good_direction():
     assert torch.allclose(search.mean, 2.0 * delta[2], rtol=0, atol=1e-14)
     # with the minus side the better one the step points the other way
     search.ask()
-    delta = search._delta.clone()
+    delta = search._pending.clone()
     start = search.mean.clone()
     search.tell(one_step_td(torch.cat([-rp, -rm])))
     assert torch.allclose(search.mean, start - 2.0 * delta[2], rtol=0, atol=1e-14)
@@ -115,10 +115,10 @@ def test_errors():
     with pytest.raises(ValueError, match="ars pairs its rollouts: give an even number of rollouts H"):
         make_search("ars", action_dim=2, feature_dim=2, batch_shape=(), rollouts=7, elites=None, init_variance=1.0)
     with pytest.raises(ValueError, match="top b"):
-        ARSSearch(mean0, init_variance=1.0, rollouts=6, top=4, generator=torch.Generator())
+        ARSSearch(mean0, init_variance=1.0, rollouts=6, top=4)
     with pytest.raises(ValueError, match="step size"):
-        ARSSearch(mean0, init_variance=1.0, rollouts=6, step_size=0.0, generator=torch.Generator())
-    search = ARSSearch(mean0, init_variance=1.0, rollouts=6, generator=torch.Generator())
+        ARSSearch(mean0, init_variance=1.0, rollouts=6, step_size=0.0)
+    search = ARSSearch(mean0, init_variance=1.0, rollouts=6)
     with pytest.raises(RuntimeError, match="without a matching ask"):
         search.tell(one_step_td(torch.zeros(6)))
     search.ask()

@@ -138,9 +138,9 @@ def test_search_tell_is_the_loop_update(credit, covariance):
     g = torch.Generator().manual_seed(5)
     mean0 = torch.randn(B, d, p, generator=g, dtype=F64)
     search = PI2Search(mean0, init_variance=0.3, rollouts=H, credit=credit, covariance=covariance,
-                       variance_floor=1e-9, generator=torch.Generator().manual_seed(2))
+                       variance_floor=1e-9, seed=2)
     theta = search.ask()
-    eps = search._eps  # the exploration it drew, theta - mean0 up to rounding
+    eps = search._pending  # the exploration it drew, theta - mean0 up to rounding
     assert torch.allclose(theta - mean0.unsqueeze(-3), eps, atol=1e-12)
     r_nan = torch.where(valid_mask(done), r, torch.full_like(r, float("nan")))  # masked steps are never read
     phi_nan = torch.where(valid_mask(done).unsqueeze(-1), phi, torch.full_like(phi, float("nan")))

@@ -9,7 +9,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from ..functional import ars_update
-from .base import Search, check_initial_variance, checked_returns
+from .gaussian import GaussianSearch
 
 __all__ = ["ARSSearch", "DEFAULT_STEP_RATIO"]
 
@@ -22,7 +22,7 @@ __all__ = ["ARSSearch", "DEFAULT_STEP_RATIO"]
 DEFAULT_STEP_RATIO = 0.25
 
 
-class ARSSearch(Search):
+class ARSSearch(GaussianSearch):
     """ARS V2-t (Mania, Guy & Recht 2018, Algorithm 2): ``N = H / 2`` antithetic pairs of
     rollouts ``M + nu delta_j`` and ``M - nu delta_j`` (``delta_j`` standard normal,
     ``d x p``), the mean stepped along the ``b`` best directions by
@@ -42,17 +42,20 @@ class ARSSearch(Search):
     Args:
         mean0: ``(*B, d, p)``. init_variance: ``s0`` per parameter, ``nu = sqrt(s0)``.
         rollouts: ``H``, even. step_size: ``alpha``; default :data:`DEFAULT_STEP_RATIO` ``* nu``
-            (the paper tunes ``alpha`` and ``nu`` per task; pass its values here). top: ``b``, the directions kept, ``1 <= b <= N``; default
-            ``max(1, N // 2)``.
-        generator: draws the directions.
+            (the paper tunes ``alpha`` and ``nu`` per task; pass its values here).
+        top: ``b``, the directions kept, ``1 <= b <= N``; default ``max(1, N // 2)``.
+        seed: of the generator that draws the directions.
     """
 
+    label = "ARS"
+    variance_meaning = " (nu = sqrt(s0))"
+
     def __init__(self, mean0: Tensor, *, init_variance: float, rollouts: int, step_size: float | None = None,
-                 top: int | None = None, generator: torch.Generator) -> None:
-        check_initial_variance("ARS", init_variance, " (nu = sqrt(s0))")
+                 top: int | None = None, seed: int = 0) -> None:
         if rollouts < 2 or rollouts % 2:
             raise ValueError(f"ars pairs its rollouts: give an even number of rollouts H (>= 2), got {rollouts}")
-        self.rollouts, self.directions = int(rollouts), int(rollouts) // 2
+        super().__init__(mean0, init_variance=init_variance, rollouts=rollouts, seed=seed)
+        self.directions = rollouts // 2
         self.noise = math.sqrt(init_variance)  # nu
         self.step_size = DEFAULT_STEP_RATIO * self.noise if step_size is None else float(step_size)  # alpha
         if not (math.isfinite(self.step_size) and self.step_size > 0):
@@ -61,34 +64,14 @@ class ARSSearch(Search):
         if not 1 <= self.top <= self.directions:
             raise ValueError(f"ARS keeps the top b of its N = H / 2 = {self.directions} directions: "
                              f"b must be between 1 and {self.directions}, got {top}")
-        self._mean = mean0.clone()
-        self.generator = generator
-        self._delta: Tensor | None = None
 
-    def ask(self) -> Tensor:
-        lead, shape = self._mean.shape[:-2], self._mean.shape[-2:]
-        self._delta = torch.randn(*lead, self.directions, *shape, generator=self.generator, dtype=self._mean.dtype,
-                                  device=self._mean.device)  # (*B, N, d, p), line 4
-        m, step = self._mean.unsqueeze(-3), self.noise * self._delta
-        return torch.cat([m + step, m - step], dim=-3)  # (*B, H, d, p): N plus rows, then N minus rows
+    def _sample(self) -> tuple[Tensor, Tensor]:
+        """The rollouts and their directions ``delta`` ``(*B, N, d, p)`` (line 4)."""
+        delta = self.draw(self.directions)
+        m, step = self._mean.unsqueeze(-3), self.noise * delta
+        return torch.cat([m + step, m - step], dim=-3), delta  # (*B, H, d, p): N plus rows, then N minus rows
 
-    def tell(self, td: TensorDictBase) -> None:
-        if self._delta is None:
-            raise RuntimeError("ARSSearch.tell() without a matching ask()")
-        returns = checked_returns(td, self._mean.shape[:-2], self.rollouts, self._mean.dtype)
-        N = self.directions
-        self._mean = ars_update(self._mean, self._delta, returns[..., :N], returns[..., N:], top=self.top,
+    def _update(self, td: TensorDictBase, delta: Tensor) -> None:
+        returns, N = self.returns(td), self.directions
+        self._mean = ars_update(self._mean, delta, returns[..., :N], returns[..., N:], top=self.top,
                                 step_size=self.step_size)
-        self._delta = None
-
-    @property
-    def mean(self) -> Tensor:
-        return self._mean
-
-    def state_dict(self) -> dict:
-        return {"mean": self._mean.clone(), "generator": self.generator.get_state()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self._mean = state["mean"].clone()
-        self.generator.set_state(state["generator"])
-        self._delta = None

@@ -1,5 +1,5 @@
-"""What every search offers the runner and the tasks: :class:`Search`, and the shared
-build settings :class:`SearchSettings`."""
+"""What every search offers the runner and the tasks: :class:`Search`; the ask/tell skeleton
+of the peers, :class:`PeerSearch`; and the shared build settings :class:`SearchSettings`."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-__all__ = ["Search", "SearchSettings", "check_initial_variance", "checked_returns", "episode_returns"]
+__all__ = ["PeerSearch", "Search", "SearchSettings", "check_elites", "check_initial_variance", "checked_returns",
+           "episode_returns"]
 
 
 def episode_returns(td: TensorDictBase, reward_key=("next", "reward")) -> Tensor:
@@ -32,6 +33,12 @@ def check_initial_variance(algorithm: str, s0: float, meaning: str = "") -> None
     ``s0`` sets (``meaning``, e.g. ``" (its step size is sqrt(s0))"``)."""
     if isinstance(s0, bool) or not (isinstance(s0, (int, float)) and math.isfinite(s0) and s0 > 0):
         raise ValueError(f"{algorithm} needs a positive finite initial variance s0{meaning}, got {s0!r}")
+
+
+def check_elites(elites: int | None, rollouts: int) -> None:
+    """A ValueError unless ``elites`` is None or a whole number ``1 <= k <= H`` (``rollouts``)."""
+    if elites is not None and not (isinstance(elites, int) and 1 <= elites <= rollouts):
+        raise ValueError(f"elites k={elites} must be between 1 and the number of rollouts H={rollouts}")
 
 
 def checked_returns(td: TensorDictBase, batch_shape: Sequence[int], rollouts: int, dtype: torch.dtype) -> Tensor:
@@ -88,6 +95,82 @@ class Search(abc.ABC):
         """``(*B, d)``: each learner's main exploration direction in action space (not
         normalised), or None if the search has none (Fig. 4.10 draws it)."""
         return None
+
+
+class PeerSearch(Search):
+    """The ask/tell skeleton of the peers (every search but the EM ones): the settings they
+    share, checked, and the pairing of each :meth:`tell` with one :meth:`ask`.
+
+    A subclass implements :meth:`_sample` (this iteration's rollouts, and what its update
+    needs of them) and :meth:`_update`; :meth:`ask` and :meth:`tell` call them, and
+    :meth:`tell` without a matching :meth:`ask` is a RuntimeError. ``mean0`` sets the learners
+    ``*B``, the parameter shape ``d x p``, the dtype and the device: :attr:`shape`,
+    :attr:`batch_shape`, :attr:`dtype`, :attr:`device`.
+
+    Args:
+        mean0: ``(*B, d, p)``, the initial mean.
+        init_variance: ``s0`` per parameter, positive and finite.
+        rollouts: ``H`` per iteration, at least :attr:`min_rollouts`.
+        elites: ``k``, the best rollouts an update uses (``1 <= k <= H``), or None: the
+            algorithm's default, or all rollouts where it has no elites.
+        seed: of the search's random draws.
+
+    Class attributes:
+        label: the algorithm's name in error messages.
+        variance_meaning: what ``s0`` sets, for the message of a bad ``s0``.
+        min_rollouts: the fewest rollouts it can update from.
+    """
+
+    label = "search"
+    variance_meaning = ""
+    min_rollouts = 1
+
+    def __init__(self, mean0: Tensor, *, init_variance: float, rollouts: int, elites: int | None = None,
+                 seed: int = 0) -> None:
+        check_initial_variance(self.label, init_variance, self.variance_meaning)
+        if not (isinstance(rollouts, int) and rollouts >= self.min_rollouts):
+            plural = "s" if self.min_rollouts > 1 else ""
+            raise ValueError(f"{self.label} needs at least {self.min_rollouts} rollout{plural} H per iteration, "
+                             f"got {rollouts!r}")
+        check_elites(elites, rollouts)
+        self.shape = mean0.shape  # (*B, d, p)
+        self.dtype, self.device = mean0.dtype, mean0.device
+        self.init_variance, self.rollouts, self.elites, self.seed = float(init_variance), rollouts, elites, int(seed)
+        self._pending: Any = None  # what the last ask() left for tell(), None once told
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """``*B``, the learners."""
+        return self.shape[:-2]
+
+    def elites_or(self, default: int) -> int:
+        """:attr:`elites`, or ``default`` where it is None."""
+        return default if self.elites is None else self.elites
+
+    def ask(self) -> Tensor:
+        theta, self._pending = self._sample()
+        return theta
+
+    def tell(self, td: TensorDictBase) -> Any:
+        if self._pending is None:
+            raise RuntimeError(f"{type(self).__name__}.tell() without a matching ask()")
+        out = self._update(td, self._pending)
+        self._pending = None
+        return out
+
+    def returns(self, td: TensorDictBase) -> Tensor:
+        """``(*B, H)``: each rollout's return (:func:`checked_returns`), in :attr:`dtype`."""
+        return checked_returns(td, self.batch_shape, self.rollouts, self.dtype)
+
+    @abc.abstractmethod
+    def _sample(self) -> tuple[Tensor, Any]:
+        """``(theta, pending)``: the ``(*B, H, d, p)`` rollouts :meth:`ask` returns, and what
+        :meth:`_update` needs of them (not None)."""
+
+    @abc.abstractmethod
+    def _update(self, td: TensorDictBase, pending: Any) -> Any:
+        """The update from the rollouts ``td`` ``[*B, H, T]`` of the :meth:`_sample` that left
+        ``pending``."""
 
 
 def _positive_finite(name: str, value: float) -> None:
@@ -155,10 +238,7 @@ class SearchSettings:
     def __post_init__(self) -> None:
         if not (isinstance(self.rollouts, int) and self.rollouts >= 1):
             raise ValueError(f"rollouts H must be a whole number >= 1, got {self.rollouts!r}")
-        if self.elites is not None and not (isinstance(self.elites, int) and 1 <= self.elites <= self.rollouts):
-            raise ValueError(
-                f"elites k={self.elites} must be between 1 and the number of rollouts H={self.rollouts}"
-            )
+        check_elites(self.elites, self.rollouts)
         _positive_finite("init_variance", self.init_variance)
 
     def elites_or(self, default: int) -> int:

@@ -1,26 +1,15 @@
 """PI^2 with covariance matrix adaptation (Theodorou, Buchli & Schaal 2010; Stulp & Sigaud
-2012) in ask/tell form: :class:`PI2Search`. The work is done in :meth:`PI2Search.tell`, six
-lines over :mod:`torch_pepper.functional.pi2`."""
+2012) in ask/tell form: :class:`PI2Search`. The work is done in its update (what
+:meth:`PI2Search.tell` runs), six lines over :mod:`torch_pepper.functional.pi2`."""
 
 from __future__ import annotations
-
-import math
 
 import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-from ..functional import (
-    pi2_averaged_probabilities,
-    pi2_costs,
-    pi2_covariance,
-    pi2_probabilities,
-    pi2_step_updates,
-    pi2_time_average,
-    pi2_time_weights,
-    valid_mask,
-)
-from .base import Search, check_initial_variance
+from ..functional import pi2, valid_mask
+from .gaussian import GaussianSearch, check_eliteness
 
 __all__ = ["PI2Search"]
 
@@ -36,7 +25,7 @@ def _factor(cov: Tensor) -> Tensor:
     return L
 
 
-class PI2Search(Search):
+class PI2Search(GaussianSearch):
     """PI^2-CMA: ``H`` rollouts ``Theta_k = M + E_k``, each row ``i`` of ``E_k`` drawn from
     ``N(0, Sigma_i)`` and held for the episode; per-step costs and probabilities, the
     exploration projected on each step's features and averaged over time
@@ -56,36 +45,34 @@ class PI2Search(Search):
             paper's temporal average, :func:`~torch_pepper.functional.pi2_averaged_probabilities`)
             or ``"first"`` (the first step's).
         eliteness: ``h``, the paper's 10. variance_floor: lower bound of every eigenvalue
-            of the covariances. generator: draws the exploration.
+            of the covariances. seed: of the generator that draws the exploration.
+
+    Attributes:
+        cov: ``(*B, d, p, p)``, each row's exploration covariance ``Sigma_i``.
     """
+
+    label = "PI^2"
+    state_fields = ("cov",)
 
     def __init__(self, mean0: Tensor, *, init_variance: float, rollouts: int, credit: str = "episode",
                  covariance: str = "average", eliteness: float = 10.0, variance_floor: float = 1e-6,
-                 generator: torch.Generator) -> None:
-        check_initial_variance("PI^2", init_variance)
-        if not (math.isfinite(eliteness) and eliteness > 0):
-            raise ValueError(f"the eliteness h must be a positive number, got {eliteness!r}")
+                 seed: int = 0) -> None:
+        super().__init__(mean0, init_variance=init_variance, rollouts=rollouts, seed=seed)
+        self.eliteness = check_eliteness(eliteness)
         if credit not in ("episode", "features", "step"):
             raise ValueError(f"credit must be 'episode', 'features' or 'step', got {credit!r}")
         if covariance not in ("average", "first"):
             raise ValueError(f"covariance must be 'average' or 'first', got {covariance!r}")
-        self.covariance = covariance
-        self._mean = mean0.clone()
+        self.covariance, self.credit, self.floor = covariance, credit, float(variance_floor)
         p = mean0.shape[-1]
         eye = torch.eye(p, dtype=mean0.dtype, device=mean0.device)
         self.cov = (float(init_variance) * eye).expand(*mean0.shape, p).clone()  # (*B, d, p, p)
         self._L = _factor(self.cov)
-        self.rollouts, self.credit = int(rollouts), credit
-        self.eliteness, self.floor = float(eliteness), float(variance_floor)
-        self.generator = generator
-        self._eps: Tensor | None = None  # (*B, H, d, p): the last ask()'s exploration
 
-    def ask(self) -> Tensor:
-        lead = self._mean.shape[:-2]
-        z = torch.randn(*lead, self.rollouts, *self._mean.shape[-2:], generator=self.generator,
-                        dtype=self._mean.dtype, device=self._mean.device)
-        self._eps = torch.einsum("...dpq,...hdq->...hdp", self._L, z)  # row i ~ N(0, Sigma_i)
-        return self._mean.unsqueeze(-3) + self._eps
+    def _sample(self) -> tuple[Tensor, Tensor]:
+        """The rollouts and their exploration ``E_k`` ``(*B, H, d, p)``."""
+        eps = torch.einsum("...dpq,...hdq->...hdp", self._L, self.draw())  # row i ~ N(0, Sigma_i)
+        return self._mean.unsqueeze(-3) + eps, eps
 
     def _steps(self, td: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
         """``r`` ``(*B, H, T)``, ``phi`` ``(*B, H, T, p)`` (0 on masked steps) and the mask."""
@@ -114,30 +101,18 @@ class PI2Search(Search):
             raise ValueError("features contain NaN or infinite values: the rollout data is broken")
         return r, phi, mask
 
-    def tell(self, td: TensorDictBase) -> None:
-        if self._eps is None:
-            raise RuntimeError("PI2Search.tell() without a matching ask()")
+    def _update(self, td: TensorDictBase, eps: Tensor) -> None:
         r, phi, mask = self._steps(td)
-        S = pi2_costs(r, phi, mask, self.credit)  # (*B, H, T)
-        P = pi2_probabilities(S, mask, self.eliteness)  # (*B, H, T)
-        steps = pi2_step_updates(self._eps, phi, P)  # (*B, T, d, p)
-        w = pi2_time_weights(phi, mask, self.credit)  # (*B, T, p)
-        self._mean = self._mean + pi2_time_average(steps, w)
+        S = pi2.pi2_costs(r, phi, mask, self.credit)  # (*B, H, T)
+        P = pi2.pi2_probabilities(S, mask, self.eliteness)  # (*B, H, T)
+        steps = pi2.pi2_step_updates(eps, phi, P)  # (*B, T, d, p)
+        w = pi2.pi2_time_weights(phi, mask, self.credit)  # (*B, T, p)
+        self._mean = self._mean + pi2.pi2_time_average(steps, w)
         # the first step's probabilities: every rollout is valid there (valid_mask)
-        Pk = pi2_averaged_probabilities(P, w) if self.covariance == "average" else P[..., 0]
-        self.cov = pi2_covariance(self._eps, Pk, self.floor)
+        Pk = pi2.pi2_averaged_probabilities(P, w) if self.covariance == "average" else P[..., 0]
+        self.cov = pi2.pi2_covariance(eps, Pk, self.floor)
         self._L = _factor(self.cov)
-        self._eps = None
-
-    @property
-    def mean(self) -> Tensor:
-        return self._mean
-
-    def state_dict(self) -> dict:
-        return {"mean": self._mean.clone(), "cov": self.cov.clone(), "generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict) -> None:
-        self._mean, self.cov = state["mean"].clone(), state["cov"].clone()
+        super().load_state_dict(state)
         self._L = _factor(self.cov)
-        self.generator.set_state(state["generator"])
-        self._eps = None

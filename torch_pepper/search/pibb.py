@@ -2,63 +2,45 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
 from ..functional import pibb_update, pibb_weights
-from .base import Search, check_initial_variance, checked_returns
+from .gaussian import GaussianSearch, check_eliteness
 
 __all__ = ["PIBBSearch"]
 
 
-class PIBBSearch(Search):
+class PIBBSearch(GaussianSearch):
     """PI^BB: ``H`` rollouts ``Theta_k ~ N(M, diag(var))``, weighted by
     :func:`~torch_pepper.functional.pibb_weights` of their returns (eliteness ``h``), the
     mean their weighted average and the variance their weighted spread around the old mean
-    (:func:`~torch_pepper.functional.pibb_update`), ``*B`` learners at once.
+    (:func:`~torch_pepper.functional.pibb_update`), ``*B`` learners at once. Every rollout
+    is weighted (PI^BB has no elites).
 
     Args:
         mean0: ``(*B, d, p)``. init_variance: ``s0`` per parameter. rollouts: ``H``.
         eliteness: ``h``, the paper's 10. variance_floor: lower bound of the variances.
-        generator: draws the exploration.
+        seed: of the generator that draws the exploration.
+
+    Attributes:
+        var: ``(*B, d, p)``, each parameter's exploration variance.
     """
 
+    label = "PI^BB"
+    state_fields = ("var",)
+
     def __init__(self, mean0: Tensor, *, init_variance: float, rollouts: int, eliteness: float = 10.0,
-                 variance_floor: float = 1e-6, generator: torch.Generator) -> None:
-        check_initial_variance("PI^BB", init_variance)
-        if not (math.isfinite(eliteness) and eliteness > 0):
-            raise ValueError(f"the eliteness h must be a positive number, got {eliteness!r}")
-        self._mean = mean0.clone()
+                 variance_floor: float = 1e-6, seed: int = 0) -> None:
+        super().__init__(mean0, init_variance=init_variance, rollouts=rollouts, seed=seed)
+        self.eliteness, self.floor = check_eliteness(eliteness), float(variance_floor)
         self.var = torch.full_like(mean0, float(init_variance))
-        self.rollouts, self.eliteness, self.floor = int(rollouts), float(eliteness), float(variance_floor)
-        self.generator = generator
-        self._asked: Tensor | None = None
 
-    def ask(self) -> Tensor:
-        lead = self._mean.shape[:-2]
-        noise = torch.randn(*lead, self.rollouts, *self._mean.shape[-2:], generator=self.generator,
-                            dtype=self._mean.dtype, device=self._mean.device)
-        self._asked = self._mean.unsqueeze(-3) + self.var.sqrt().unsqueeze(-3) * noise
-        return self._asked
+    def _sample(self) -> tuple[Tensor, Tensor]:
+        theta = self._mean.unsqueeze(-3) + self.var.sqrt().unsqueeze(-3) * self.draw()
+        return theta, theta
 
-    def tell(self, td: TensorDictBase) -> None:
-        if self._asked is None:
-            raise RuntimeError("PIBBSearch.tell() without a matching ask()")
-        returns = checked_returns(td, self._mean.shape[:-2], self.rollouts, self._mean.dtype)
-        self._mean, self.var = pibb_update(self._asked, pibb_weights(returns, self.eliteness), self._mean, self.floor)
-        self._asked = None
-
-    @property
-    def mean(self) -> Tensor:
-        return self._mean
-
-    def state_dict(self) -> dict:
-        return {"mean": self._mean.clone(), "var": self.var.clone(), "generator": self.generator.get_state()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self._mean, self.var = state["mean"].clone(), state["var"].clone()
-        self.generator.set_state(state["generator"])
-        self._asked = None
+    def _update(self, td: TensorDictBase, theta: Tensor) -> None:
+        weights = pibb_weights(self.returns(td), self.eliteness)
+        self._mean, self.var = pibb_update(theta, weights, self._mean, self.floor)

@@ -122,7 +122,7 @@ def _cmaes(s: SearchSettings, *, diagonal: bool = False) -> Search:
 def _pibb(s: SearchSettings) -> Search:
     """PI^BB with its paper's eliteness h = 10 over all rollouts; ignores ``elites``."""
     return PIBBSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts,
-                      variance_floor=s.variance_floor, generator=_generator(s))
+                      variance_floor=s.variance_floor, seed=s.seed)
 
 
 def _ars(s: SearchSettings) -> Search:
@@ -132,8 +132,7 @@ def _ars(s: SearchSettings) -> Search:
     without ``elites``; ignores ``temperature``."""
     # without elites: ARSSearch's own default, b = N / 2
     top = None if s.elites is None else max(1, min(s.rollouts // 2, s.elites // 2))
-    return ARSSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, top=top,
-                     generator=_generator(s))
+    return ARSSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, top=top, seed=s.seed)
 
 
 #: PI^2's credit for each task credit: on a task whose step reward depends on that step's
@@ -154,7 +153,7 @@ def _pi2(s: SearchSettings) -> Search:
     credit = PI2_CREDITS.get(s.credit, s.credit)
     return PI2Search(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, credit=credit,
                      covariance=PI2_COVARIANCES.get(credit, "average"), variance_floor=s.variance_floor,
-                     generator=_generator(s))
+                     seed=s.seed)
 
 
 def _evotorch(s: SearchSettings, *, algo: str) -> Search:
