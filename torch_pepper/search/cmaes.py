@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-from .base import Search, check_initial_variance, checked_returns
+from .base import PeerSearch, checked_returns
 
 __all__ = ["CMAESSearch"]
 
@@ -31,7 +31,7 @@ class _Unpickler(pickle.Unpickler):
         return np.random.randn.__self__
 
 
-class CMAESSearch(Search):
+class CMAESSearch(PeerSearch):
     """CMA-ES from the ``cma`` package (pycma), one ``CMAEvolutionStrategy`` per learner.
 
     It searches ``vec(Theta)`` (``d p`` dims) with ``x0 = vec(M0)``, ``sigma0 = sqrt(s0)``,
@@ -39,9 +39,10 @@ class CMAESSearch(Search):
     iterations; fitness = minus the rollout's return. Nothing of CMA-ES is re-implemented.
 
     Args:
-        x0: ``(*B, d, p)`` initial means.
+        mean0: ``(*B, d, p)`` initial means.
         init_variance: ``s0`` per parameter (positive, finite).
-        rollouts: ``H`` (popsize). elites: ``k`` (``CMA_mu``).
+        rollouts: ``H`` (popsize). elites: ``k`` (``CMA_mu``); None: pycma's own default,
+            ``H // 2``.
         seed: learner ``b`` uses seed ``seed + b`` and its own random stream, so a learner's
             run does not depend on the others (``b`` of a batch seeded ``s`` is the single
             learner seeded ``s + b``; a run's trials can be split between processes).
@@ -65,20 +66,18 @@ class CMAESSearch(Search):
     threads (``threadpoolctl.threadpool_limits(1)``, as the command line does).
     """
 
-    def __init__(
-        self, x0: Tensor, *, init_variance: float, rollouts: int, elites: int, seed: int, diagonal: bool = False
-    ) -> None:
+    label = "CMA-ES"
+    variance_meaning = " (its step size is sqrt(s0))"
+
+    def __init__(self, mean0: Tensor, *, init_variance: float, rollouts: int, elites: int | None = None,
+                 seed: int = 0, diagonal: bool = False) -> None:
         import cma
 
-        if not 1 <= elites <= rollouts:
-            raise ValueError(f"elites k={elites} must be between 1 and rollouts H={rollouts}")
-        check_initial_variance("CMA-ES", init_variance, " (its step size is sqrt(s0))")
-        self.shape = x0.shape
-        self.dtype, self.device = x0.dtype, x0.device
-        flat = x0.reshape(-1, x0.shape[-2] * x0.shape[-1]).double().cpu().numpy()
+        super().__init__(mean0, init_variance=init_variance, rollouts=rollouts, elites=elites, seed=seed)
+        flat = mean0.reshape(-1, mean0.shape[-2] * mean0.shape[-1]).double().cpu().numpy()
         opts = {
-            "popsize": int(rollouts),
-            "CMA_mu": int(elites),
+            "popsize": rollouts,
+            "CMA_mu": self.elites_or(max(1, rollouts // 2)),
             "verbose": -9,
             "maxiter": float("inf"),
             "maxfevals": float("inf"),
@@ -96,17 +95,15 @@ class CMAESSearch(Search):
             opts["CMA_diagonal"] = True
         known = cma.CMAOptions()
         opts = {k: v for k, v in opts.items() if k in known}
-        self.rollouts = int(rollouts)
         caller = np.random.get_state()
         self.es, self.streams = [], []
         for b, x in enumerate(flat):
             # what pycma's seed option does (np.random.seed), except that pycma takes seed 0
             # for "from the clock": seeded here, seed + b = 0 is as repeatable as any other
-            np.random.seed(int(seed) + b)
+            np.random.seed(self.seed + b)
             self.es.append(cma.CMAEvolutionStrategy(x, float(np.sqrt(init_variance)), dict(opts, seed=float("nan"))))
             self.streams.append(np.random.get_state())
         np.random.set_state(caller)
-        self._asked: list | None = None
 
     def _each(self, call) -> list:
         """``call(b, es)`` for every learner, each on its own state of numpy's global generator."""
@@ -120,18 +117,15 @@ class CMAESSearch(Search):
             np.random.set_state(caller)
         return out
 
-    def ask(self) -> Tensor:
-        self._asked = self._each(lambda b, es: np.asarray(es.ask()))  # each (H, d p)
-        sols = torch.as_tensor(np.stack(self._asked), dtype=self.dtype, device=self.device)
-        return sols.reshape(*self.shape[:-2], self.rollouts, *self.shape[-2:])
+    def _sample(self) -> tuple[Tensor, list]:
+        """The rollouts and each learner's solutions, ``(H, d p)`` arrays."""
+        asked = self._each(lambda b, es: np.asarray(es.ask()))
+        sols = torch.as_tensor(np.stack(asked), dtype=self.dtype, device=self.device)
+        return sols.reshape(*self.batch_shape, self.rollouts, *self.shape[-2:]), asked
 
-    def tell(self, td: TensorDictBase) -> None:
-        if self._asked is None:
-            raise RuntimeError("CMAESSearch.tell() without a matching ask()")
+    def _update(self, td: TensorDictBase, asked: list) -> None:
         returns = checked_returns(td, (len(self.es),), self.rollouts, torch.float64).cpu().numpy()
-        asked = self._asked
         self._each(lambda b, es: es.tell(list(asked[b]), list(-returns[b])))
-        self._asked = None
 
     @property
     def mean(self) -> Tensor:
@@ -158,7 +152,7 @@ class CMAESSearch(Search):
                              "random stream: it cannot continue exactly; start a new run")
         self.es = _Unpickler(io.BytesIO(state["es"])).load()
         self.streams = list(state["streams"])
-        self._asked = None
+        self._pending = None
 
 
 def _covariance(es) -> np.ndarray:

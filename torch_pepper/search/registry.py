@@ -114,9 +114,9 @@ def _power(s: SearchSettings, *, covariance: str) -> Search:
 
 
 def _cmaes(s: SearchSettings, *, diagonal: bool = False) -> Search:
-    # elites None: pycma's own default, CMA_mu = popsize // 2
-    return CMAESSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts,
-                       elites=s.elites_or(max(1, s.rollouts // 2)), seed=s.seed, diagonal=diagonal)
+    """CMA-ES (pycma), ``elites`` its ``CMA_mu`` (None: pycma's own default, ``popsize // 2``)."""
+    return CMAESSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, elites=s.elites,
+                       seed=s.seed, diagonal=diagonal)
 
 
 def _pibb(s: SearchSettings) -> Search:
