@@ -139,7 +139,8 @@ def test_shapes_dtype_and_the_checks(name):
     s.tell(quadratic_td(theta, torch.ones(D, P)))
     with pytest.raises(RuntimeError, match="without a matching ask"):
         s.tell(quadratic_td(theta, torch.ones(D, P)))
-    from torch_pepper.search.nes import PGPESearch, SNESSearch
+    from torch_pepper.search.nes import SNESSearch
+    from torch_pepper.search.pgpe import PGPESearch
 
     cls = SNESSearch if name == "snes" else PGPESearch
     with pytest.raises(ValueError, match="positive finite initial variance"):
@@ -173,7 +174,8 @@ def test_a_saved_checkpoint_resumes_exactly_and_elites_change_nothing(name):
 def no_evotorch(monkeypatch):
     """evotorch as if not installed (importing it fails, find_spec finds nothing)."""
     monkeypatch.setitem(sys.modules, "evotorch", None)
-    monkeypatch.delitem(sys.modules, "torch_pepper.search.nes", raising=False)
+    for module in ("nes", "pgpe", "evotorch_adapter"):
+        monkeypatch.delitem(sys.modules, f"torch_pepper.search.{module}", raising=False)
 
 
 def test_without_evotorch_the_builders_say_what_to_install(no_evotorch):

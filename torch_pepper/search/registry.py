@@ -158,16 +158,18 @@ def _pi2(s: SearchSettings) -> Search:
 
 def _evotorch(s: SearchSettings, *, algo: str) -> Search:
     """SNES or PGPE-with-ClipUp from evotorch (the ``[peers]`` extra), evotorch's own update
-    rules and recommended settings (:mod:`torch_pepper.search.nes`), from the same initial mean
-    and standard deviation ``sqrt(s0)`` as every other algorithm, ``H`` rollouts a population,
-    seed ``seed + b`` for learner ``b``; ignores ``elites`` (both weigh every rollout by its
-    rank) and ``temperature`` (ranks ignore the returns' scale)."""
+    rules and recommended settings (:mod:`torch_pepper.search.nes`,
+    :mod:`torch_pepper.search.pgpe`), from the same initial mean and standard deviation
+    ``sqrt(s0)`` as every other algorithm, ``H`` rollouts a population, seed ``seed + b`` for
+    learner ``b``; ignores ``elites`` (both weigh every rollout by its rank) and
+    ``temperature`` (ranks ignore the returns' scale)."""
     line = missing_extra([algo])
     if line is not None:
         raise ModuleNotFoundError(line, name="evotorch")
-    from .nes import PGPESearch, SNESSearch  # imports evotorch (and ray) only when asked for
-
-    cls = SNESSearch if algo == "snes" else PGPESearch
+    if algo == "snes":  # imports evotorch (and ray) only when asked for
+        from .nes import SNESSearch as cls
+    else:
+        from .pgpe import PGPESearch as cls
     return cls(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, seed=s.seed)
 
 
