@@ -47,9 +47,9 @@ def finished(tmp_path_factory):
 
 
 def test_algorithm_names_are_the_search_registry():
-    from torch_pepper.search import ALGORITHMS
+    from torch_pepper.search import REGISTRY
 
-    assert tuple(ALGORITHMS) == names.ALGORITHMS
+    assert tuple(REGISTRY) == names.ALGORITHMS
 
 
 def test_registry_action_dims_are_the_tasks():

@@ -20,7 +20,7 @@ from torch_pepper.functional import (
     pibb_weights,
     valid_mask,
 )
-from torch_pepper.search import ALGORITHMS, PI2Search, make_search
+from torch_pepper.search import REGISTRY, PI2Search, make_search
 
 torch.set_num_threads(1)
 F64 = torch.float64
@@ -244,11 +244,11 @@ def test_pi2_learns_a_per_step_tracking_task():
 
 
 def test_registry_entry_and_settings():
-    assert ALGORITHMS["pi2"].credit
+    assert REGISTRY["pi2"].credit
     s = make_search("pi2", action_dim=3, feature_dim=2, batch_shape=(2, 5), rollouts=4, elites=2, init_variance=0.7,
                     credit="features")
     assert isinstance(s, PI2Search) and s.credit == "step"  # the per-step cost on such tasks
-    assert s.covariance == "average" and ALGORITHMS["pi2"].credit_for("features") == "step"
+    assert s.covariance == "average" and REGISTRY["pi2"].credit_for("features") == "step"
     episodic = make_search("pi2", action_dim=1, feature_dim=1, batch_shape=(1,), rollouts=2, elites=None,
                            init_variance=1.0)
     assert episodic.credit == "episode" and episodic.covariance == "first"

@@ -214,7 +214,7 @@ def run_task_in_workers(task, cfg, out, algos, workers, make_task, store, partia
     """
     import torch
 
-    from .search import ALGORITHMS as REGISTRY
+    from .search import REGISTRY
     from .storage import load_part
 
     hook = task.on_iteration

@@ -18,7 +18,7 @@ from torch import Tensor
 
 from .config import RunConfig
 from .parallel import Throttle, part_path, remove_parts, run_task_in_workers
-from .search import ALGORITHMS as REGISTRY
+from .search import REGISTRY
 from .search import Search, episode_returns, make_search
 from .storage import (
     atomic_save,

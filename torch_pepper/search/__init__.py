@@ -7,10 +7,10 @@ Every search is a :class:`Search` and has the same loop::
     search.tell(td)               # the update
     search.mean                   # (*B, d, p): the mean policy, evaluated like the others'
 
-:data:`ALGORITHMS` maps each algorithm name to its :class:`Algorithm` entry (its builder);
+:data:`REGISTRY` maps each algorithm name to its :class:`Algorithm` entry (its builder);
 :func:`make_search` builds one by name. The peers share :class:`PeerSearch` (the checked
 settings, ask/tell pairing); those drawing from a generator of their own (PI^BB, PI^2, ARS)
-are :class:`GaussianSearch`. A new peer is one file and one entry in :data:`ALGORITHMS`.
+are :class:`GaussianSearch`. A new peer is one file and one entry in :data:`REGISTRY`.
 """
 
 from .ars import ARSSearch
@@ -20,13 +20,13 @@ from .em import EMSearch, PePPERSearch
 from .gaussian import GaussianSearch
 from .pi2 import PI2Search
 from .pibb import PIBBSearch
-from .registry import ADAPTIVE_CENTRE, ADAPTIVE_EPSILON, ALGORITHMS, COMPARISON, Algorithm, make_search
+from .registry import ADAPTIVE_CENTRE, ADAPTIVE_EPSILON, COMPARISON, REGISTRY, Algorithm, make_search
 
 __all__ = [
     "ADAPTIVE_CENTRE",
     "ADAPTIVE_EPSILON",
-    "ALGORITHMS",
     "COMPARISON",
+    "REGISTRY",
     "ARSSearch",
     "Algorithm",
     "CMAESSearch",

@@ -22,7 +22,7 @@ from .em import EMSearch, PePPERSearch
 from .pi2 import PI2Search
 from .pibb import PIBBSearch
 
-__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ALGORITHMS", "PI2_COVARIANCES", "PI2_CREDITS", "COMPARISON",
+__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "COMPARISON", "PI2_COVARIANCES", "PI2_CREDITS", "REGISTRY",
            "Algorithm", "make_search"]
 
 #: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): the run's
@@ -173,8 +173,9 @@ def _evotorch(s: SearchSettings, *, algo: str) -> Search:
     return cls(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, seed=s.seed)
 
 
-#: Every algorithm by name, in the order the command line lists them.
-ALGORITHMS: Mapping[str, Algorithm] = MappingProxyType({a.name: a for a in (
+#: Every algorithm's :class:`Algorithm` entry by its name, in the order the command line lists
+#: them (the names alone, without torch: :data:`torch_pepper.names.ALGORITHMS`).
+REGISTRY: Mapping[str, Algorithm] = MappingProxyType({a.name: a for a in (
     Algorithm("pepper", partial(_pepper, noise="diagonal")),
     Algorithm("pepper-isotropic", partial(_pepper, noise="isotropic")),
     Algorithm("power-static", partial(_power, covariance="static")),
@@ -193,7 +194,7 @@ ALGORITHMS: Mapping[str, Algorithm] = MappingProxyType({a.name: a for a in (
 
 
 def make_search(algo: str, **settings) -> Search:
-    """Build one of :data:`ALGORITHMS` with the shared settings (keywords of
+    """Build one of :data:`REGISTRY` with the shared settings (keywords of
     :class:`SearchSettings`: ``action_dim``, ``feature_dim``, ``batch_shape``, ``rollouts``,
     ``elites``, ``init_variance``, and optionally ``latent_dim``, ``temperature``,
     ``variance_floor``, ``estep``, ``weighting``, ``epsilon``, ``credit``, ``mean0``, ``seed``,
@@ -204,6 +205,6 @@ def make_search(algo: str, **settings) -> Search:
     >>> s.ask().shape, s.latent_dims.tolist()
     (torch.Size([4, 6, 3, 2]), [1, 1, 1, 1])
     """
-    if algo not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
-    return ALGORITHMS[algo].build(SearchSettings(**settings))
+    if algo not in REGISTRY:
+        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(REGISTRY)}")
+    return REGISTRY[algo].build(SearchSettings(**settings))
