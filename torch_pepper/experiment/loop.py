@@ -11,8 +11,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..search import ALGORITHMS as REGISTRY
-from ..search import Search, episode_returns, make_search
+from ..search import REGISTRY, Search, episode_returns, make_search
 from .config import RunConfig
 from .results import stats
 from .task import Task

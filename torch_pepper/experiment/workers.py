@@ -106,7 +106,7 @@ def run_in_workers(run: RunRecord, algos: list[str], make_task: Callable[[], Tas
     """
     from tqdm.auto import tqdm
 
-    from ..search import ALGORITHMS as REGISTRY
+    from ..search import REGISTRY
 
     cfg, out, hook = run.cfg, run.out, run.task.on_iteration
     plan, parts = run.plan, run.parts

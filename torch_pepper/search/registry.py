@@ -22,7 +22,7 @@ from .em import EMSearch, PePPERSearch
 from .pi2 import PI2Search
 from .pibb import PIBBSearch
 
-__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ALGORITHMS", "PI2_COVARIANCES", "PI2_CREDITS", "COMPARISON",
+__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "COMPARISON", "PI2_COVARIANCES", "PI2_CREDITS", "REGISTRY",
            "Algorithm", "make_search"]
 
 #: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): the run's
@@ -114,15 +114,15 @@ def _power(s: SearchSettings, *, covariance: str) -> Search:
 
 
 def _cmaes(s: SearchSettings, *, diagonal: bool = False) -> Search:
-    # elites None: pycma's own default, CMA_mu = popsize // 2
-    return CMAESSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts,
-                       elites=s.elites_or(max(1, s.rollouts // 2)), seed=s.seed, diagonal=diagonal)
+    """CMA-ES (pycma), ``elites`` its ``CMA_mu`` (None: pycma's own default, ``popsize // 2``)."""
+    return CMAESSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, elites=s.elites,
+                       seed=s.seed, diagonal=diagonal)
 
 
 def _pibb(s: SearchSettings) -> Search:
     """PI^BB with its paper's eliteness h = 10 over all rollouts; ignores ``elites``."""
     return PIBBSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts,
-                      variance_floor=s.variance_floor, generator=_generator(s))
+                      variance_floor=s.variance_floor, seed=s.seed)
 
 
 def _ars(s: SearchSettings) -> Search:
@@ -132,8 +132,7 @@ def _ars(s: SearchSettings) -> Search:
     without ``elites``; ignores ``temperature``."""
     # without elites: ARSSearch's own default, b = N / 2
     top = None if s.elites is None else max(1, min(s.rollouts // 2, s.elites // 2))
-    return ARSSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, top=top,
-                     generator=_generator(s))
+    return ARSSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, top=top, seed=s.seed)
 
 
 #: PI^2's credit for each task credit: on a task whose step reward depends on that step's
@@ -154,26 +153,29 @@ def _pi2(s: SearchSettings) -> Search:
     credit = PI2_CREDITS.get(s.credit, s.credit)
     return PI2Search(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, credit=credit,
                      covariance=PI2_COVARIANCES.get(credit, "average"), variance_floor=s.variance_floor,
-                     generator=_generator(s))
+                     seed=s.seed)
 
 
 def _evotorch(s: SearchSettings, *, algo: str) -> Search:
     """SNES or PGPE-with-ClipUp from evotorch (the ``[peers]`` extra), evotorch's own update
-    rules and recommended settings (:mod:`torch_pepper.search.nes`), from the same initial mean
-    and standard deviation ``sqrt(s0)`` as every other algorithm, ``H`` rollouts a population,
-    seed ``seed + b`` for learner ``b``; ignores ``elites`` (both weigh every rollout by its
-    rank) and ``temperature`` (ranks ignore the returns' scale)."""
+    rules and recommended settings (:mod:`torch_pepper.search.nes`,
+    :mod:`torch_pepper.search.pgpe`), from the same initial mean and standard deviation
+    ``sqrt(s0)`` as every other algorithm, ``H`` rollouts a population, seed ``seed + b`` for
+    learner ``b``; ignores ``elites`` (both weigh every rollout by its rank) and
+    ``temperature`` (ranks ignore the returns' scale)."""
     line = missing_extra([algo])
     if line is not None:
         raise ModuleNotFoundError(line, name="evotorch")
-    from .nes import PGPESearch, SNESSearch  # imports evotorch (and ray) only when asked for
-
-    cls = SNESSearch if algo == "snes" else PGPESearch
+    if algo == "snes":  # imports evotorch (and ray) only when asked for
+        from .nes import SNESSearch as cls
+    else:
+        from .pgpe import PGPESearch as cls
     return cls(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, seed=s.seed)
 
 
-#: Every algorithm by name, in the order the command line lists them.
-ALGORITHMS: Mapping[str, Algorithm] = MappingProxyType({a.name: a for a in (
+#: Every algorithm's :class:`Algorithm` entry by its name, in the order the command line lists
+#: them (the names alone, without torch: :data:`torch_pepper.names.ALGORITHMS`).
+REGISTRY: Mapping[str, Algorithm] = MappingProxyType({a.name: a for a in (
     Algorithm("pepper", partial(_pepper, noise="diagonal")),
     Algorithm("pepper-isotropic", partial(_pepper, noise="isotropic")),
     Algorithm("power-static", partial(_power, covariance="static")),
@@ -192,7 +194,7 @@ ALGORITHMS: Mapping[str, Algorithm] = MappingProxyType({a.name: a for a in (
 
 
 def make_search(algo: str, **settings) -> Search:
-    """Build one of :data:`ALGORITHMS` with the shared settings (keywords of
+    """Build one of :data:`REGISTRY` with the shared settings (keywords of
     :class:`SearchSettings`: ``action_dim``, ``feature_dim``, ``batch_shape``, ``rollouts``,
     ``elites``, ``init_variance``, and optionally ``latent_dim``, ``temperature``,
     ``variance_floor``, ``estep``, ``weighting``, ``epsilon``, ``credit``, ``mean0``, ``seed``,
@@ -203,6 +205,6 @@ def make_search(algo: str, **settings) -> Search:
     >>> s.ask().shape, s.latent_dims.tolist()
     (torch.Size([4, 6, 3, 2]), [1, 1, 1, 1])
     """
-    if algo not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
-    return ALGORITHMS[algo].build(SearchSettings(**settings))
+    if algo not in REGISTRY:
+        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(REGISTRY)}")
+    return REGISTRY[algo].build(SearchSettings(**settings))
