@@ -51,6 +51,26 @@ def _next_at_or_after(flag: Tensor) -> Tensor:
     return at.flip(-1).cummin(-1).values.flip(-1)
 
 
+def _flat_flags(td: TensorDictBase, nb: int, is_init_key: NestedKey, done_key: NestedKey
+                ) -> tuple[TensorDictBase, Tensor, Tensor]:
+    """``td`` with its learners flattened ``[nl, N, L]``, and its checked ``is_init`` and
+    ``done`` flags ``(nl, N, L)``."""
+    if nb < 0 or td.batch_dims != nb + 2:
+        raise ValueError(f"split_episodes takes a batch [*B, N, L] (rows, time); got batch size {tuple(td.batch_size)}")
+    keys = td.keys(include_nested=True)
+    for key in (is_init_key, done_key):
+        if key not in keys:
+            raise KeyError(f"split_episodes needs {key!r} in the batch (add torchrl's InitTracker "
+                           "to the env: torch_pepper.envs.episodic_exploration does)")
+    N, L = td.batch_size[nb:]
+    nl = int(torch.Size(td.batch_size[:nb]).numel())
+    flat = td.reshape(nl, N, L)
+    is_init = flat.get(is_init_key).reshape(nl, N, L).to(torch.bool)
+    done = flat.get(done_key).reshape(nl, N, L).to(torch.bool)
+    check_episode_starts(is_init, is_init_key)
+    return flat, is_init, done
+
+
 def split_episodes(
     td: TensorDictBase,
     *,
@@ -90,19 +110,8 @@ def split_episodes(
             [ True,  True,  True]]))
     """
     nb = td.batch_dims - 2 if batch_dims is None else int(batch_dims)
-    if nb < 0 or td.batch_dims != nb + 2:
-        raise ValueError(f"split_episodes takes a batch [*B, N, L] (rows, time); got batch size {tuple(td.batch_size)}")
-    keys = td.keys(include_nested=True)
-    for key in (is_init_key, done_key):
-        if key not in keys:
-            raise KeyError(f"split_episodes needs {key!r} in the batch (add torchrl's InitTracker "
-                           "to the env: torch_pepper.envs.episodic_exploration does)")
-    B, (N, L) = td.batch_size[:nb], td.batch_size[nb:]
-    nl = int(torch.Size(B).numel())
-    flat = td.reshape(nl, N, L)
-    is_init = flat.get(is_init_key).reshape(nl, N, L).to(torch.bool)
-    done = flat.get(done_key).reshape(nl, N, L).to(torch.bool)
-    check_episode_starts(is_init, is_init_key)
+    flat, is_init, done = _flat_flags(td, nb, is_init_key, done_key)
+    B, (nl, N, L) = td.batch_size[:nb], is_init.shape
 
     # every episode: (learner, row, first step), in torch.nonzero's row-major order
     b, n, t0 = is_init.nonzero(as_tuple=True)
@@ -139,7 +148,7 @@ def split_episodes(
     t_idx = torch.minimum(t0.reshape(nl, H, 1) + s, last)
     out = flat[b_idx, n_idx, t_idx]
     valid = s < length.reshape(nl, H, 1)  # (nl, H, T)
-    if mask_key in keys:
+    if mask_key in td.keys(include_nested=True):
         valid = valid & out.get(mask_key).reshape(nl, H, T).to(torch.bool)
     pad = out.get(done_key)  # one flag per step, e.g. (nl, H, T, 1)
     out.set(done_key, pad | ~valid.reshape(pad.shape))

@@ -152,14 +152,8 @@ class PePPERPolicy(EpisodicPolicy):
         max_latent_dim: int | None = None,
         latent_rule: LatentDimRule | None = None,
     ) -> None:
-        super().__init__(
-            action_dim=action_dim,
-            feature_dim=feature_dim,
-            batch_shape=batch_shape,
-            init_variance=init_variance,
-            dtype=dtype,
-            device=device,
-        )
+        super().__init__(action_dim=action_dim, feature_dim=feature_dim, batch_shape=batch_shape,
+                         init_variance=init_variance, dtype=dtype, device=device)
         if noise not in ("diagonal", "isotropic"):
             raise ValueError(f"noise must be 'diagonal' or 'isotropic', got {noise!r}")
         self.noise, self.isotropic = noise, noise == "isotropic"
@@ -250,14 +244,8 @@ class PoWERPolicy(EpisodicPolicy):
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
     ) -> None:
-        super().__init__(
-            action_dim=action_dim,
-            feature_dim=feature_dim,
-            batch_shape=batch_shape,
-            init_variance=init_variance,
-            dtype=dtype,
-            device=device,
-        )
+        super().__init__(action_dim=action_dim, feature_dim=feature_dim, batch_shape=batch_shape,
+                         init_variance=init_variance, dtype=dtype, device=device)
         self.kind = power_covariance(covariance)
         self.kind.create(self, self.init_variance)
         self.covariance = covariance
