@@ -12,6 +12,7 @@ import torch
 from .config import RunConfig
 from .loop import run_algorithm
 from .pool import ProcessPool
+from .ray_pool import RayPool, check_cluster
 from .results import config_dict
 from .storage import (
     Throttle,
@@ -139,7 +140,7 @@ class Run:
 def _check_workers(task: Task, workers: int, make_task) -> None:
     hook = task.on_iteration
     if workers > 1 and make_task is None:
-        raise ValueError("run_task(workers > 1) needs make_task, a picklable callable that builds the task in "
+        raise ValueError("run_task(workers > 1 or cluster=...) needs make_task, a picklable callable that builds the task in "
                          "each worker process (e.g. functools.partial of a module-level function)")
     if workers > 1 and hook is not None and type(hook).merge is IterationHook.merge \
             and type(hook).state_dict is not IterationHook.state_dict:
@@ -158,6 +159,7 @@ def run_task(
     resume: bool = False,
     workers: int = 1,
     make_task: Callable[[], Task] | None = None,
+    cluster: str | None = None,
 ) -> dict[str, Any]:
     """Run every algorithm of ``cfg``; write ``out/results.json`` after each one and at the end.
 
@@ -183,11 +185,18 @@ def run_task(
     number of workers continues from it), and the task's hook must have
     :meth:`IterationHook.merge`. The logger gets each algorithm's curves when it ends.
 
+    ``cluster`` (``"ray"``, ``"auto"``, ``"ray://HOST:PORT"``) runs the same units as Ray
+    tasks on that cluster (:class:`~torch_pepper.experiment.ray_pool.RayPool`), split for
+    its CPUs, with the same results as the local pool for the same split; it needs
+    ``make_task`` as ``workers > 1`` does.
+
     While it runs, ``out`` holds ``run.lock`` (:func:`~torch_pepper.experiment.storage.locked_folder`):
     a second run into ``out`` meanwhile raises :class:`~torch_pepper.experiment.storage.FolderInUseError`.
     """
     cfg.check()
-    _check_workers(task, workers, make_task)
+    if cluster is not None:
+        check_cluster(cluster)
+    _check_workers(task, 2 if cluster is not None else workers, make_task)
     out = Path(out)
     state = load_checkpoint(out) if resume else None
     with locked_folder(out):  # a second run into out is refused until this one ends
@@ -196,7 +205,10 @@ def run_task(
         if not resume:  # a new run in an old run's folder must not continue that run's parts
             for algo in pending:
                 remove_parts(out, algo)
-        if workers > 1 and len(pending) > 1:
+        if cluster is not None:
+            run_in_workers(run, pending, make_task, RayPool(cluster, threads=torch.get_num_threads()),
+                           progress=progress)
+        elif workers > 1 and len(pending) > 1:
             run_in_workers(run, pending, make_task, ProcessPool(workers, threads=torch.get_num_threads()),
                            progress=progress)
         else:  # (a worker run's finished trial ranges are not needed: one process runs all trials)

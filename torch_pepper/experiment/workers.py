@@ -19,12 +19,20 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from .config import RunConfig
-from .pool import ProcessPool
 from .results import log_entry, merge_trials
 from .storage import Throttle, atomic_save, load_part, part_path
 from .task import Task
 
 __all__ = ["AlgorithmUnit", "RunRecord", "run_in_workers", "split_trials"]
+
+
+class Pool(Protocol):
+    """Where units run: :class:`~torch_pepper.experiment.pool.ProcessPool` (local processes)
+    or :class:`~torch_pepper.experiment.ray_pool.RayPool` (a Ray cluster)."""
+
+    workers: int
+
+    def run(self, units: dict, *, done: Callable, failed: Callable, news: Callable) -> None: ...
 
 
 class RunRecord(Protocol):
@@ -65,7 +73,8 @@ class AlgorithmUnit:
     """One algorithm (its ``trials`` range, or all) of a run, to be called in a worker: it
     builds the task with ``make_task`` (picklable), continues from ``resume`` (a part
     checkpoint) if given, checkpoints itself to its part file in ``out``, and returns its
-    results entry and its copy of the task hook's state."""
+    results entry and its copy of the task hook's state. Called again after its worker died,
+    it goes on from its own part checkpoint instead, where that is readable."""
 
     make_task: Callable[[], Task]
     algo: str
@@ -79,22 +88,24 @@ class AlgorithmUnit:
 
         from .loop import run_algorithm
 
+        path = part_path(Path(self.out), self.algo, self.trials)
+        # a unit run again (its worker died) goes on from its own part, where this node sees it
+        resume = load_part(path) if path.is_file() else self.resume
         task = self.make_task()
         hook = task.on_iteration
-        if self.resume is not None and hook is not None and self.resume.get("hook") is not None:
-            hook.load_state_dict(self.resume["hook"])
-        path = part_path(Path(self.out), self.algo, self.trials)
+        if resume is not None and hook is not None and resume.get("hook") is not None:
+            hook.load_state_dict(resume["hook"])
 
         def write(current: dict) -> None:
             payload = dict(current, hook=None if hook is None else hook.state_dict())
             atomic_save(lambda p: torch.save(payload, p), path)
 
-        entry = run_algorithm(task, self.algo, self.cfg, progress=False, resume=self.resume,
+        entry = run_algorithm(task, self.algo, self.cfg, progress=False, resume=resume,
                               checkpoint=Throttle(self.cfg.checkpoint_every, write), report=report, trials=self.trials)
         return entry, None if hook is None else hook.state_dict()
 
 
-def run_in_workers(run: RunRecord, algos: list[str], make_task: Callable[[], Task], pool: ProcessPool, *,
+def run_in_workers(run: RunRecord, algos: list[str], make_task: Callable[[], Task], pool: Pool, *,
                    progress: bool = True) -> None:
     """The ``algos`` of ``run`` as units in ``pool``, each finished algorithm handed to
     ``run.finished`` as it ends.

@@ -1,0 +1,107 @@
+"""A run on a Ray cluster of two nodes (``run_task(cluster=...)``): the results of the local
+pool for the same split, a killed worker's unit run again with nothing lost, and a run
+started locally resumed on the cluster."""
+
+import json
+import os
+from functools import partial
+from pathlib import Path
+
+import pytest
+import torch
+
+ray = pytest.importorskip("ray", reason="the [ray] extra is not installed")
+
+from ray.cluster_utils import Cluster  # noqa: E402
+
+from torch_pepper.experiment import RunConfig, run_task  # noqa: E402
+from torch_pepper.tasks.arm import FinalMeans, make_task  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """Two nodes of one CPU each, on this machine."""
+    nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    nodes.add_node(num_cpus=1)
+    # the workers import this file's hooks as pytest's driver does
+    here = Path(__file__).resolve().parent
+    path = os.pathsep.join([str(here), *map(str, here.parents)][:3])
+    ray.init(address=nodes.address, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": path}})
+    try:
+        yield "auto"  # the driver is connected: "auto" joins that cluster
+    finally:
+        ray.shutdown()
+        nodes.shutdown()
+
+
+def config(**kw):
+    return RunConfig(**dict(dict(algos=["pepper", "cmaes"], trials=3, iterations=6, rollouts=8, elites=4, latent_dim=2,
+                                 init_variance=0.01, checkpoint_every=0.0), **kw))
+
+
+def without_seconds(results: dict) -> dict:
+    return {**results, "algorithms": {a: {k: v for k, v in e.items() if k != "seconds"}
+                                      for a, e in results["algorithms"].items()}}
+
+
+class Stop(FinalMeans):
+    """At ``algo``'s iteration ``at``, once (a file marks it): ``how="raise"`` raises, as a
+    simulator error would; ``how="kill"`` ends the worker process at once, as a lost node does."""
+
+    def __init__(self, iterations, trials, algo, at, marker, how):
+        super().__init__(iterations, trials)
+        self.algo, self.at, self.marker, self.how = algo, at, Path(marker), how
+
+    def __call__(self, algo, iteration, search, td):
+        super().__call__(algo, iteration, search, td)
+        if algo == self.algo and iteration == self.at and not self.marker.exists():
+            self.marker.touch()
+            if self.how == "kill":
+                os._exit(1)
+            raise RuntimeError("simulator died")
+
+
+def run(out, cfg, hook, **where):
+    build = partial(make_task, num_joints=5, on_iteration=hook)
+    return run_task(build(), cfg, out, progress=False, make_task=build, **where)
+
+
+def test_the_cluster_gives_the_local_pools_results(tmp_path, cluster):
+    cfg = config()
+    here, there = FinalMeans(cfg.iterations, cfg.trials), FinalMeans(cfg.iterations, cfg.trials)
+    local = run(tmp_path / "local", cfg, here, workers=2)
+    remote = run(tmp_path / "ray", cfg, there, cluster=cluster)
+    assert without_seconds(remote) == without_seconds(local)
+    for algo in cfg.algos:  # the hook's state came back from the Ray workers too
+        assert torch.equal(there.means[algo], here.means[algo])
+    assert not list((tmp_path / "ray").glob("checkpoint.*.pt"))
+
+
+def test_a_killed_worker_loses_nothing(tmp_path, cluster):
+    cfg = config()
+    local = run(tmp_path / "local", cfg, FinalMeans(cfg.iterations, cfg.trials), workers=2)
+    hook = Stop(cfg.iterations, cfg.trials, "cmaes", 4, tmp_path / "killed", "kill")
+    with pytest.warns(RuntimeWarning, match=r"worker running \('cmaes', \(\d, \d\)\) died; Ray runs it again"):
+        remote = run(tmp_path / "ray", cfg, hook, cluster=cluster)
+    assert hook.marker.exists()
+    assert without_seconds(remote) == without_seconds(local)
+
+
+def test_a_run_started_locally_resumes_on_the_cluster(tmp_path, cluster):
+    cfg = config()
+    full = run(tmp_path / "full", cfg, FinalMeans(cfg.iterations, cfg.trials), workers=1)
+    hook = Stop(cfg.iterations, cfg.trials, "cmaes", 3, tmp_path / "died", "raise")
+    with pytest.raises(RuntimeError, match="simulator died"):
+        run(tmp_path / "cut", cfg, hook, workers=2)
+    assert json.loads((tmp_path / "cut" / "results.json").read_text())["error"] == "RuntimeError: simulator died"
+    resumed = run(tmp_path / "cut", cfg, hook, cluster=cluster, resume=True)
+    assert without_seconds(resumed) == without_seconds(full)
+
+
+def test_a_cluster_that_is_not_one_is_refused_before_anything_is_written(tmp_path):
+    with pytest.raises(ValueError, match="ray://HOST:PORT"):
+        run(tmp_path / "x", config(), None, cluster="slurm")
+    assert not (tmp_path / "x").exists()

@@ -1,0 +1,150 @@
+"""Units of work on a Ray cluster: :class:`RayPool`, the cluster implementation of
+:class:`~torch_pepper.experiment.pool.ProcessPool`'s :meth:`run`.
+
+A unit (a picklable ``unit(report) -> result``) runs as a Ray task with ``threads`` CPUs;
+``report(news)`` reaches the driver through a Ray queue. Ray reruns a task whose worker
+process or node died (``retries`` times); the unit then starts again from what it saved
+(an :class:`~torch_pepper.experiment.workers.AlgorithmUnit` from its part checkpoint,
+where the node can read it, else from its start), so the results are unchanged, and the
+driver warns once per rerun, naming the unit.
+
+Why Ray tasks rather than torchrl's ``RayCollector``: a unit is a whole algorithm (or a
+range of its trials) that returns one results entry, not a stream of frames from a policy
+the driver updates; ``RayCollector`` moves batches of steps to the driver at every call.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from collections.abc import Callable, Hashable, Mapping
+from typing import Any
+
+__all__ = ["CLUSTER_HELP", "RayPool", "check_cluster", "connect"]
+
+CLUSTER_HELP = ("ray (start Ray on this machine), auto (join the Ray cluster this machine is part of), or "
+                "ray://HOST:PORT (join that cluster's client server)")
+
+_STARTED = "__started__"  # the news a unit sends first, with its process id
+
+
+def check_cluster(cluster: str) -> str:
+    """``cluster`` if it is ``"ray"``, ``"auto"`` or ``"ray://HOST:PORT"``, else a ValueError
+    that lists the choices; and a ValueError naming the extra if Ray is not installed."""
+    import importlib.util
+
+    if not isinstance(cluster, str) or not (cluster in ("ray", "auto") or cluster.startswith("ray://")):
+        raise ValueError(f"cluster must be {CLUSTER_HELP}; got {cluster!r}")
+    if importlib.util.find_spec("ray") is None:
+        raise ValueError("a Ray cluster needs the ray package: pip install 'torch-pepper[ray]'")
+    return cluster
+
+
+def connect(cluster: str) -> None:
+    """Connect this process to ``cluster`` (see :func:`check_cluster`) unless it already is."""
+    import ray
+
+    check_cluster(cluster)
+    if ray.is_initialized():
+        return
+    address = None if cluster == "ray" else cluster
+    ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+
+
+def _call(key: Hashable, unit, queue, threads: int) -> Any:
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(threads)
+    threadpool_limits(threads)
+    torch.set_flush_denormal(True)  # as the command line does: far-off features are denormals
+    queue.put((key, _STARTED, os.getpid()))
+    return unit(lambda news: queue.put((key, news, None)))
+
+
+class RayPool:
+    """Runs units as Ray tasks on ``cluster`` (:meth:`run`, as :class:`ProcessPool`'s).
+
+    Args:
+        cluster: ``"ray"``, ``"auto"`` or ``"ray://HOST:PORT"`` (:func:`connect`).
+        workers: how many units the work is split for (trial ranges of algorithms with
+            independent learners); default the cluster's CPUs divided by ``threads``.
+        threads: CPUs (torch and BLAS threads) each unit asks Ray for.
+        retries: how often Ray reruns a unit whose worker process or node died.
+    """
+
+    def __init__(self, cluster: str, *, workers: int | None = None, threads: int = 1, retries: int = 3) -> None:
+        import ray
+
+        connect(cluster)
+        self.threads, self.retries = threads, retries
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        self.workers = max(1, cpus // threads) if workers is None else workers
+
+    def run(
+        self,
+        units: Mapping[Hashable, Callable],
+        *,
+        done: Callable[[Hashable, Any], None],
+        failed: Callable[[Hashable, Exception], None] = lambda key, exc: None,
+        news: Callable[[Hashable, Any], None] = lambda key, news: None,
+    ) -> None:
+        """Run every unit; ``done(key, result)`` as each one ends, ``news(key, value)`` for each
+        ``report(value)``. A unit's exception is raised here after ``failed(key, exc)``, once
+        the other units are cancelled; a unit whose worker died more than ``retries`` times
+        raises a ``RuntimeError`` that names it."""
+        import ray
+        from ray.util.queue import Empty, Queue
+
+        if not units:
+            return
+        queue = Queue()
+        task = ray.remote(num_cpus=self.threads, max_retries=self.retries)(_call)
+        refs = {task.remote(key, unit, queue, self.threads): key for key, unit in units.items()}
+        starts: dict[Hashable, int] = {}
+        try:
+            while refs:
+                for key, value, pid in _drain(queue, Empty):
+                    if value != _STARTED:
+                        news(key, value)
+                        continue
+                    starts[key] = starts.get(key, 0) + 1
+                    if starts[key] > 1:
+                        warnings.warn(f"the Ray worker running {key} died; Ray runs it again (attempt "
+                                      f"{starts[key]}, pid {pid}) from what it saved: the results stay the same",
+                                      RuntimeWarning, stacklevel=2)
+                ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.2)
+                for ref in ready:
+                    key = refs.pop(ref)
+                    done(key, self._result(ref, key, failed))
+        finally:
+            for ref in refs:
+                ray.cancel(ref, force=True)
+            ray.kill(queue.actor)
+
+    def _result(self, ref, key: Hashable, failed: Callable[[Hashable, Exception], None]) -> Any:
+        import ray
+
+        try:
+            return ray.get(ref)
+        except ray.exceptions.RayTaskError as exc:  # the unit raised: raise its own exception
+            cause = exc.as_instanceof_cause()
+            failed(key, cause)
+            raise cause from None
+        except ray.exceptions.RayError as exc:  # its worker or node died more often than retries
+            error = RuntimeError(f"Ray lost the worker running {key} {self.retries + 1} times ({type(exc).__name__}); "
+                                 "its checkpoints stay for a resume")
+            failed(key, error)
+            raise error from exc
+
+
+def _drain(queue, empty) -> list[tuple]:
+    """Every message waiting in ``queue`` now."""
+    out = []
+    while True:
+        try:
+            out.append(queue.get_nowait())
+        except empty:
+            return out
+        time.sleep(0)
