@@ -63,14 +63,16 @@ def make_task(*, device="cpu", num_joints: int = 26, on_iteration=None) -> Task:
                 on_iteration=on_iteration, credit="features")
 
 
-def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, workers: int = 1) -> dict:
+def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, workers: int = 1,
+        cluster: str | None = None) -> dict:
     """``torch-pepper arm``: results.json, curves.png, pairs.png, table.md, arm.png (and
     latent_dim.png if a latent dim changed) in ``out``. The figures and the table are drawn
     after each algorithm (to watch a long run) and all again at the end, also on a resume.
 
     ``logger``: a torchrl logger of the per-iteration metrics (:mod:`torch_pepper.experiment.loggers`), or None.
     ``workers``: processes running the algorithms side by side (the results equal one
-    process's; see :func:`~torch_pepper.experiment.run.run_task`).
+    process's; see :func:`~torch_pepper.experiment.run_task`). ``cluster``: the same units
+    as Ray tasks on that cluster (``"ray"``, ``"auto"``, ``"ray://HOST:PORT"``).
     """
     out = Path(out)
     finals = FinalMeans(cfg.iterations, cfg.trials)
@@ -89,7 +91,7 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, w
             figures(results)
 
     results = run_task(task, cfg, out, progress=progress, logger=logger, after_each=progress_figures,
-                       resume=resume, workers=workers, make_task=build)
+                       resume=resume, workers=workers, make_task=build, cluster=cluster)
     figures(results)
     lead = "pepper" if "pepper" in finals.means else next(iter(finals.means), None)
     if lead is not None:

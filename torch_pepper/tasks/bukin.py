@@ -64,6 +64,12 @@ class Fig410Recorder(IterationHook):
     def load_state_dict(self, state: dict) -> None:
         self.frames = state["frames"]
 
+    def merge(self, algo: str, state: dict, trials: tuple[int, int] | None = None) -> None:
+        # a copy that ran trials lo..hi-1 saw trial lo as its learner 0: it drew this trial
+        # only if lo is 0 (this recorder's trial is one of the first range's)
+        if algo in state["frames"] and (trials is None or (trials[0] == 0 and self.trial < trials[1])):
+            self.frames[algo] = state["frames"][algo]
+
     def __call__(self, algo: str, iteration: int, search, td) -> None:
         if iteration not in PANELS:
             return
@@ -78,7 +84,7 @@ class Fig410Recorder(IterationHook):
         }
 
 
-def make_task(recorder: Fig410Recorder | None = None, device="cpu") -> Task:
+def make_task(recorder: Fig410Recorder | None = None, device="cpu", temperature: float | None = None) -> Task:
     return Task(
         name="bukin",
         env=BukinEnv(device=device, dtype=torch.float64),
@@ -86,28 +92,31 @@ def make_task(recorder: Fig410Recorder | None = None, device="cpu") -> Task:
         feature_dim=1,
         metrics=metrics,
         mean0=initial_means,
-        temperature=TASKS["bukin"].defaults["temperature"],
+        temperature=TASKS["bukin"].defaults["temperature"] if temperature is None else temperature,
         on_iteration=recorder,
         # float64: on the ridge, float32 rounding of y - 0.01 x^2 alone gives f ~ 0.03
         dtype=torch.float64,
     )
 
 
-def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -> dict:
+def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, cluster: str | None = None) -> dict:
     """``torch-pepper bukin``: results.json, ``fig410_<algo>.png`` and (if the latent dim
     changed) latent_dim.png in ``out``, all written after the run, also on a resume.
 
     ``cfg.extra["temperature"]`` is lambda (default ``TASKS["bukin"].defaults["temperature"]``).
     ``logger``: a torchrl logger of the per-iteration metrics (:mod:`torch_pepper.experiment.loggers`), or None.
+    ``cluster``: the algorithms (and trial ranges) as Ray tasks on that cluster.
     """
+    from functools import partial
     from pathlib import Path
 
     from ..experiment import run_task
 
     recorder = Fig410Recorder(trial=0, elites=cfg.elites)
-    task = make_task(recorder, device=cfg.device)
-    task.temperature = cfg.extra.setdefault("temperature", TASKS["bukin"].defaults["temperature"])
-    results = run_task(task, cfg, Path(out), progress=progress, resume=resume, logger=logger)
+    temperature = cfg.extra.setdefault("temperature", TASKS["bukin"].defaults["temperature"])
+    build = partial(make_task, Fig410Recorder(trial=0, elites=cfg.elites), device=cfg.device, temperature=temperature)
+    results = run_task(make_task(recorder, device=cfg.device, temperature=temperature), cfg, Path(out),
+                       progress=progress, resume=resume, logger=logger, make_task=build, cluster=cluster)
     from ..plotting import plot_fig410, plot_latent_dims
 
     plot_latent_dims(results, Path(out) / "latent_dim.png")

@@ -60,16 +60,26 @@ class NaoEpisodes:
     far in ``results.json``).
 
     Args:
-        workers: worker processes (``<= 1``: none).
+        workers: worker processes (``<= 1``: none); with ``cluster``, Ray actors (at least 1).
+        cluster: ``"ray"``, ``"auto"`` or ``"ray://HOST:PORT"``: the episodes on that Ray
+            cluster's actors (:class:`~torch_pepper.envs.nao.ray_pool.NaoRayPool`), laid out
+            as over ``workers`` local processes.
         retries: how many times an ``episode`` call whose worker failed is re-run.
         settings: the simulator's :class:`~torch_pepper.envs.nao.NaoSimSettings`.
     """
 
-    def __init__(self, workers: int = 2, *, retries: int = 1, settings: NaoSimSettings | None = None) -> None:
+    def __init__(self, workers: int = 2, *, retries: int = 1, settings: NaoSimSettings | None = None,
+                 cluster: str | None = None) -> None:
         self.workers = int(workers)
         self.retries = int(retries)
         self.settings = NaoSimSettings() if settings is None else settings
-        self.pool = NaoRolloutPool(self.workers, settings=self.settings) if self.workers >= 2 else None
+        self.pool = None
+        if cluster is not None:
+            from ..envs.nao.ray_pool import NaoRayPool
+
+            self.pool = NaoRayPool(cluster, max(self.workers, 1), settings=self.settings)
+        elif self.workers >= 2:
+            self.pool = NaoRolloutPool(self.workers, settings=self.settings)
         self._envs: dict[int, NaoOneLegEnv] = {}
         self.failures: list[str] = []  # messages of the worker failures seen (recovered or not)
 
@@ -172,9 +182,11 @@ class PoseRecorder(IterationHook):
         self.iterations, self.means = state["iterations"], state["means"]
 
 
-def make_task(workers: int = 2, *, settings: NaoSimSettings | None = None, on_iteration=None) -> Task:
-    """The ``nao`` task: 26 joint offsets x 2 features, rollouts over ``workers`` processes."""
-    return Task(name="nao", env=NaoEpisodes(workers, settings=settings), action_dim=len(JOINT_NAMES),
+def make_task(workers: int = 2, *, settings: NaoSimSettings | None = None, on_iteration=None,
+              cluster: str | None = None) -> Task:
+    """The ``nao`` task: 26 joint offsets x 2 features, rollouts over ``workers`` processes
+    (Ray actors of ``cluster``, if given)."""
+    return Task(name="nao", env=NaoEpisodes(workers, settings=settings, cluster=cluster), action_dim=len(JOINT_NAMES),
                 feature_dim=NUM_FEATURES, metrics=metrics, on_iteration=on_iteration)
 
 
@@ -184,7 +196,8 @@ def success_counts(entry: dict, trials: int) -> dict[str, int]:
     return {str(i): round(share * trials) for i, share in enumerate(entry.get("success_mean", []))}
 
 
-def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, workers: int = 2) -> dict:
+def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, workers: int = 2,
+        cluster: str | None = None) -> dict:
     """``torch-pepper nao``: results.json, successes.png, final_pose.png, first_iterations.png,
     grid.png in ``out``.
 
@@ -194,12 +207,13 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, w
     continues from the last checkpoint). ``resume``: continue the run checkpointed in
     ``out``. The success counts and the figures are written after the runs, every time
     (also when resuming a run that had finished), from the checkpointed :class:`PoseRecorder`.
-    ``logger``: a torchrl logger for the per-iteration metrics, or None.
+    ``logger``: a torchrl logger for the per-iteration metrics, or None. ``cluster``: the
+    episodes on that Ray cluster's actors, ``workers`` of them (see :class:`NaoEpisodes`).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     recorder = PoseRecorder(cfg.iterations)
-    task = make_task(workers, on_iteration=recorder)
+    task = make_task(workers, on_iteration=recorder, cluster=cluster)
     try:
         results = run_task(task, cfg, out, progress=progress, resume=resume, logger=logger)  # saves a broken run itself
         if task.env.failures:

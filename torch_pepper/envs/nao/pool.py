@@ -224,16 +224,20 @@ class NaoRolloutPool:
         padded = torch.full((self.workers, m, NUM_STEPS, actions.shape[-1]), float("nan"))
         slot = torch.arange(n)
         padded[slot // c, slot % c] = actions
-        self._ensure(m)
         doing = [_task_of(i * c, min(n, (i + 1) * c), n) for i in range(self.workers)]
-        for i in range(self.workers):
-            self._send(i, ("episodes", padded[i]), doing[i])
-        parts = [self._receive(i, doing[i]) for i in range(self.workers)]
+        parts = self._simulate(padded, m, doing)
         out = torch.stack(parts, dim=0)[slot // c, slot % c]  # [n, T]
         out = out.reshape(*batch, NUM_STEPS)
         out.names = [None] * len(batch) + ["time"]
         out.set(("exploration", "theta"), expand_theta(theta))
         return out
+
+    def _simulate(self, padded: torch.Tensor, m: int, doing: list[str]) -> list[TensorDict]:
+        """Worker ``i``'s episodes of the actions ``padded[i]`` (``(m, T, 26)``), for every ``i``."""
+        self._ensure(m)
+        for i in range(self.workers):
+            self._send(i, ("episodes", padded[i]), doing[i])
+        return [self._receive(i, doing[i]) for i in range(self.workers)]
 
     def close(self) -> None:
         """Stop the workers (they exit on their own; any still running after 5 s are killed)."""
