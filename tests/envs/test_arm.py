@@ -1,11 +1,9 @@
-"""The planar arm: URDF, kinematics (pytorch-kinematics vs closed form vs by hand), the env,
-its figures."""
+"""The planar arm env (``envs/arm.py``): specs, the vectorised episode against ``rollout``,
+rewards, features, resets and seeding."""
 
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -14,90 +12,12 @@ from torchrl.envs.utils import check_env_specs
 
 from torch_pepper.envs.arm import ArmTrackingEnv, ellipse_target
 from torch_pepper.envs.arm_kinematics import (
-    arm_chain,
-    chain_forward_kinematics,
     planar_arm_urdf,
     planar_forward_kinematics,
-    planar_joint_positions,
 )
 from torch_pepper.modules.time_features import GaussianTimeFeatures
-from torch_pepper.plotting import draw_arm, plot_arm
 
 torch.set_num_threads(1)
-
-PI = math.pi
-
-
-# ----------------------------------------------------------------------------- kinematics
-
-
-@pytest.mark.parametrize("shape", [(26,), (7, 26), (2, 3, 26), (5, 4)])
-def test_pytorch_kinematics_equals_closed_form(shape):
-    g = torch.Generator().manual_seed(sum(shape))
-    q = (torch.rand(shape, generator=g, dtype=torch.float64) * 2 - 1) * 2 * PI
-    chain = arm_chain(shape[-1], torch.float64, "cpu")
-    pk_xy = chain_forward_kinematics(q, chain)
-    cf_xy = planar_forward_kinematics(q)
-    assert pk_xy.shape == cf_xy.shape == (*shape[:-1], 2)
-    torch.testing.assert_close(pk_xy, cf_xy, rtol=0, atol=1e-10)
-    # the closed form's tip is the last of its joint positions
-    torch.testing.assert_close(planar_joint_positions(q)[..., -1, :], cf_xy, rtol=0, atol=1e-12)
-
-
-@pytest.mark.parametrize(
-    "q, expected",
-    [
-        ((PI / 2, 0.0), (0.0, 2.0)),
-        ((0.0, 0.0, 0.0), (3.0, 0.0)),
-        ((0.0, PI / 2), (1.0, 1.0)),
-        ((PI,), (-1.0, 0.0)),
-        ((PI / 2, -PI / 2, PI / 2), (1.0, 2.0)),
-        ((PI / 3, PI / 3), (0.5 - 0.5, math.sqrt(3) / 2 + math.sqrt(3) / 2)),
-    ],
-)
-def test_small_arms_by_hand(q, expected):
-    q = torch.tensor(q, dtype=torch.float64)
-    expected = torch.tensor(expected, dtype=torch.float64)
-    torch.testing.assert_close(planar_forward_kinematics(q), expected, rtol=0, atol=1e-12)
-    chain = arm_chain(q.shape[-1], torch.float64)
-    torch.testing.assert_close(chain_forward_kinematics(q, chain), expected, rtol=0, atol=1e-12)
-
-
-def test_joint_positions_by_hand():
-    q = torch.tensor([0.0, PI / 2], dtype=torch.float64)
-    expected = torch.tensor([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]], dtype=torch.float64)
-    torch.testing.assert_close(planar_joint_positions(q), expected, rtol=0, atol=1e-12)
-    # link length scales every position
-    torch.testing.assert_close(planar_joint_positions(q, 0.5), 0.5 * expected, rtol=0, atol=1e-12)
-
-
-def test_urdf_at_zero_puts_end_effector_at_n():
-    N = 26
-    urdf = planar_arm_urdf(N)
-    assert urdf.count('type="revolute"') == N and urdf.count('<axis xyz="0 0 1"/>') == N
-    chain = arm_chain(N, torch.float64)
-    assert chain.n_joints == N
-    assert chain.get_joint_parameter_names() == [f"joint_{i}" for i in range(1, N + 1)]
-    frames = chain.forward_kinematics(torch.zeros(1, N, dtype=torch.float64), end_only=False)
-    ee = frames["end_effector"].get_matrix()[0]  # (4, 4)
-    torch.testing.assert_close(ee[:3, 3], torch.tensor([N, 0.0, 0.0], dtype=torch.float64))
-    torch.testing.assert_close(ee[:3, :3], torch.eye(3, dtype=torch.float64))
-    # joint i sits at (i - 1, 0, 0): joint 1 at the origin, unit links
-    for i in (1, 2, 13, N):
-        pos = frames[f"link_{i}"].get_matrix()[0, :3, 3]
-        torch.testing.assert_close(pos, torch.tensor([i - 1.0, 0.0, 0.0], dtype=torch.float64))
-    # rotating joint 1 by pi/2 swings the whole arm onto the y axis
-    q = torch.zeros(1, N, dtype=torch.float64)
-    q[0, 0] = PI / 2
-    tip = chain.forward_kinematics(q).get_matrix()[0, :3, 3]
-    torch.testing.assert_close(tip, torch.tensor([0.0, N, 0.0], dtype=torch.float64), rtol=0, atol=1e-12)
-
-
-def test_arm_chain_is_cached_per_dtype():
-    assert arm_chain(5, torch.float32) is arm_chain(5, torch.float32, "cpu")
-    c64 = arm_chain(5, torch.float64)
-    assert c64 is not arm_chain(5, torch.float32)
-    assert c64.dtype == torch.float64
 
 
 def test_ellipse_target():
@@ -111,9 +31,6 @@ def test_ellipse_target():
     torch.testing.assert_close(
         tgt[-1], torch.tensor([math.cos(0.15 * t) + 23.5, 1.5 * math.sin(0.15 * t) + 2.0], dtype=torch.float64)
     )
-
-
-# ----------------------------------------------------------------------------- env
 
 
 @pytest.mark.parametrize("kinematics", ["closed_form", "pytorch_kinematics"])
@@ -258,48 +175,3 @@ def test_bad_arguments():
         ArmTrackingEnv().episode(torch.zeros(26, 18))
     with pytest.raises(ValueError):
         planar_arm_urdf(0)
-
-
-def test_draw_arm():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    env = ArmTrackingEnv()
-    theta = 0.1 * torch.randn(26, 19, generator=torch.Generator().manual_seed(0))
-    td = env.episode(theta)
-    target = ellipse_target(26, 50)
-    fig, ax = plt.subplots()
-    out = draw_arm(ax, td["action"], target, every=5)
-    assert out is ax
-    lines = ax.get_lines()
-    assert len(lines) == 11 + 2  # t = 0, 5, ..., 45 and the last (49); the target; the tip path
-    tip_path = lines[-1].get_xydata()
-    torch.testing.assert_close(
-        torch.as_tensor(tip_path), planar_forward_kinematics(td["action"].double()), rtol=0, atol=1e-5
-    )
-    assert torch.allclose(torch.as_tensor(lines[-2].get_xydata()), target.double())
-    assert ax.get_aspect() == 1.0
-    plt.close(fig)
-
-
-def test_plot_arm_writes_png(tmp_path):
-    env = ArmTrackingEnv(num_joints=5, num_features=3, horizon=8)
-    plot_arm(env, 0.1 * torch.ones(5, 3), tmp_path / "arm.png", title="five joints")
-    data = (tmp_path / "arm.png").read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    assert [f.name for f in tmp_path.iterdir()] == ["arm.png"]  # no temporary file left
-
-
-def test_task_modules_do_not_import_matplotlib():
-    """The figure code lives in torch_pepper.plotting and imports matplotlib only when drawing."""
-    code = (
-        "import sys\n"
-        "import torch_pepper.tasks.arm, torch_pepper.tasks.bukin, torch_pepper.plotting\n"
-        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('matplotlib', 'pybullet'))\n"
-        "print(' '.join(bad))\n"
-        "sys.exit(1 if bad else 0)\n"
-    )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, f"imported: {proc.stdout.strip()} {proc.stderr[-2000:]}"

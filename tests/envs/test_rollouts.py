@@ -1,17 +1,15 @@
-"""How a gym run evaluates and seeds: the mean over ``eval_episodes`` episodes, and common
-random numbers (``common_starts``) for envs with random starts."""
+"""How a gym run's episodes are played (``envs/rollouts.py``): common random numbers
+(``common_starts``) for envs with random starts."""
 
 import pytest
 import torch
 from torchrl.envs import PendulumEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torch_pepper import load_policy, train
 from torch_pepper.envs import GymFactory, with_features
 from torch_pepper.envs.rollouts import EnvEpisodes, EnvSetupError
 
 pytest.importorskip("gymnasium")  # the [gym] extra
-
 torch.set_num_threads(1)
 
 
@@ -22,19 +20,6 @@ def episodes(rows: int, **kw) -> EnvEpisodes:
 
 def starts(td) -> torch.Tensor:
     return td.get("observation")[..., 0, :]  # (*B, H, o): each rollout's first observation
-
-
-def test_the_evaluation_is_the_mean_over_its_episodes(tmp_path):
-    from torch_pepper.envs.playback import play_episodes
-
-    res = train(GymFactory("Pendulum-v1"), "pepper", "observation", iterations=2, rollouts=4, max_steps=20,
-                eval_episodes=3, out=tmp_path, progress=False)
-    actor = load_policy(tmp_path)
-    played = play_episodes("Pendulum-v1", actor, episodes=3, seed=actor.seed)
-    assert len({e.total for e in played}) == 3  # three different starts
-    mean = sum(e.total for e in played) / 3
-    assert res["algorithms"]["pepper"]["final"]["return"][0] == pytest.approx(mean, rel=1e-12)
-    assert res["config"]["eval_episodes"] == 3
 
 
 def test_common_starts_give_an_iterations_rollouts_one_start_and_the_evaluation_fixed_ones():

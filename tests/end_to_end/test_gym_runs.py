@@ -1,16 +1,38 @@
-"""``torch-pepper gym ENV_ID``: a whole run with its files, resume, one-line mistakes, and the
-MuJoCo env wrapper (specs, features without Gymnasium's info entries, rendered frames)."""
+"""Whole Gymnasium runs: ``torch-pepper gym ENV_ID`` with its files, resume, play and
+one-line mistakes; the evaluation's mean over its episodes; a killed MuJoCo run resumed."""
 
 import json
 
 import pytest
 import torch
 
+from tests.helpers import strip_seconds
+from torch_pepper import load_policy, train
 from torch_pepper.cli import main
-
-gym = pytest.importorskip("gymnasium")  # the [gym] extra
+from torch_pepper.envs import GymFactory
+from torch_pepper.experiment.storage import load_checkpoint
 
 torch.set_num_threads(1)
+gym = pytest.importorskip("gymnasium")  # the [gym] extra
+
+
+def test_gym_run_with_observation_features_resumes_to_the_uninterrupted_result(tmp_path):
+    """The features read each pass's first observation: every pass starts from a reset of every
+    copy of the vector env, whatever the pass before left in it (the resumed run never played it)."""
+    pytest.importorskip("mujoco")
+    from tests.helpers import killed_while_publishing
+    from torch_pepper import train
+    from torch_pepper.envs import GymFactory
+
+    def run(out, resume=False):
+        return train(GymFactory("InvertedPendulum-v5"), "pepper-adaptive", "observation", iterations=4, rollouts=4,
+                     elites=2, trials=2, out=out, progress=False, checkpoint_every=0.0, resume=resume)
+
+    full = run(tmp_path / "full")
+    killed_while_publishing("checkpoint.pt", 3, lambda: run(tmp_path / "cut"))  # iterations 0, 1, then dies
+    assert load_checkpoint(tmp_path / "cut")["current"]["iteration"] == 1
+    assert strip_seconds(run(tmp_path / "cut", resume=True)) == strip_seconds(full)
+
 
 TINY = ["--iterations", "2", "--rollouts", "4", "--trials", "2", "--max-steps", "30", "--no-progress",
         "--logger", "none"]
@@ -75,19 +97,6 @@ def test_gym_mistakes_end_in_one_line(tmp_path, capsys):
     assert err.startswith(f"torch-pepper: {tmp_path} holds no saved policy") and err.count("\n") == 1, err
     assert main(["gym", "Pendulum-v1", "--features", "pixels", "--out", str(tmp_path / "z")]) == 2
     assert "expected one of time, observation" in capsys.readouterr().err
-
-
-def test_mujoco_env_features_leave_out_the_info_entries(tmp_path):
-    pytest.importorskip("mujoco")
-    from torchrl.envs.utils import check_env_specs
-
-    from torch_pepper.envs import GymFactory, with_features
-
-    env = with_features(GymFactory("InvertedPendulum-v5")(num_envs=3), "observation", max_steps=20)
-    check_env_specs(env)
-    assert "reward_survive" in env.observation_spec.keys()  # Gymnasium's info entry, beside the state
-    assert env.observation_spec["features"].shape == (3, 4 + 1)  # the 4 state dims and the constant
-    env.close()
 
 
 def test_frames_and_play_replay_the_best_trials_final_episode(tmp_path, capsys):
@@ -176,3 +185,16 @@ def test_time_features_take_the_episode_length_of_an_env_without_a_time_limit_fr
         gym.registry.pop("TorchPepperTest/FixedLength-v0")
     assert res["config"]["max_steps"] == 7 and res["config"]["feature_dim"] == 7
     assert res["algorithms"]["pepper"]["final"]["length"] == [7.0]
+
+
+def test_the_evaluation_is_the_mean_over_its_episodes(tmp_path):
+    from torch_pepper.envs.playback import play_episodes
+
+    res = train(GymFactory("Pendulum-v1"), "pepper", "observation", iterations=2, rollouts=4, max_steps=20,
+                eval_episodes=3, out=tmp_path, progress=False)
+    actor = load_policy(tmp_path)
+    played = play_episodes("Pendulum-v1", actor, episodes=3, seed=actor.seed)
+    assert len({e.total for e in played}) == 3  # three different starts
+    mean = sum(e.total for e in played) / 3
+    assert res["algorithms"]["pepper"]["final"]["return"][0] == pytest.approx(mean, rel=1e-12)
+    assert res["config"]["eval_episodes"] == 3

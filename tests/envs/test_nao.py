@@ -1,5 +1,5 @@
-"""NAO one-leg env: URDF, standing, scripted lift, specs, determinism, settings, worker pool,
-render, the banner-free pybullet import."""
+"""NAO one-leg env (``envs/nao``): URDF, standing, scripted lift, specs, determinism,
+settings, worker pool, render, the banner-free pybullet import."""
 
 from __future__ import annotations
 
@@ -310,5 +310,3 @@ def test_sole_heights_routine(env1):
         low, mid, top = sim.sole_heights(side)
         assert low <= mid <= top < low + 0.01 and abs(low) < 2e-3  # standing: flat on the ground
     assert sim.left_foot_height() == sim.sole_heights("l")[0]
-
-

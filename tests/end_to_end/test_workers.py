@@ -1,6 +1,6 @@
-"""Algorithms side by side in worker processes (``run_task(workers=N)``, ``torch-pepper arm
---workers N``): the same results as one process, the hook's state gathered, a worker's
-failure recorded and resumed from its own checkpoint."""
+"""Algorithms side by side in worker processes (``run_task(workers=N)``): the same results as
+one process, the hook's state gathered, a worker's failure recorded and resumed from its own
+checkpoint."""
 
 import json
 from functools import partial
@@ -9,10 +9,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from test_resume import strip_seconds
-from torch_pepper.experiment import merge_trials
-from torch_pepper.experiment.storage import part_path
+from tests.helpers import strip_seconds
 from torch_pepper.experiment import IterationHook, RunConfig, run_task
+from torch_pepper.experiment.storage import part_path
 from torch_pepper.tasks.arm import FinalMeans, make_task
 
 torch.set_num_threads(1)
@@ -91,14 +90,6 @@ def test_an_unreadable_worker_checkpoint_is_discarded_and_its_unit_runs_again(tm
         resumed = run(tmp_path / "cut", cfg, hook, workers=1, resume=True)
     assert len([w for w in caught if "discarded" in str(w.message)]) == 1 and not part.exists()
     assert strip_seconds(resumed) == strip_seconds(full)
-
-
-def test_a_split_algorithms_seconds_are_wall_time():
-    """Its trial ranges run side by side: the slowest range's time, not their sum."""
-    parts = [{"per_trial": {"return": [[1.0, 2.0]]}, "final": {"return": [1.0, 2.0]}, "seconds": 3.0},
-             {"per_trial": {"return": [[4.0]]}, "final": {"return": [4.0]}, "seconds": 2.0}]
-    entry = merge_trials(parts)
-    assert entry["seconds"] == 3.0 and entry["return_mean"] == [7.0 / 3] and entry["final"]["return"] == [1.0, 2.0, 4.0]
 
 
 class Keeps(IterationHook):

@@ -1,26 +1,24 @@
-"""The command line: the task registry, start-up without torch, and every mistake a user can
-make ending in one line on stderr, a non-zero exit and no damage to earlier results."""
+"""The command line: start-up without torch, the defaults, and every mistake a user can make
+ending in one line on stderr, a non-zero exit and no damage to earlier results."""
 
-import inspect
 import json
 import math
 import os
 import shutil
 import subprocess
 import sys
-from importlib import metadata, import_module
+from importlib import import_module, metadata
 
 import pytest
 import torch
 
-from torch_pepper import names
-from torch_pepper.experiment import loggers
 from torch_pepper.cli import build_parser, main
 from torch_pepper.envs.bukin import BukinEnv
-from torch_pepper.experiment import RunConfig
+from torch_pepper.experiment import RunConfig, loggers
 from torch_pepper.tasks import TASKS
 
 torch.set_num_threads(1)
+
 
 TINY = ["--trials", "2", "--iterations", "3", "--no-progress", "--logger", "none"]
 
@@ -42,32 +40,6 @@ def finished(tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "bukin"
     assert main(["bukin", *TINY, "--out", str(out)]) == 0
     return out
-
-
-# ---- the registry --------------------------------------------------------------------------
-
-
-def test_algorithm_names_are_the_search_registry():
-    from torch_pepper.search import ALGORITHMS
-
-    assert tuple(ALGORITHMS) == names.ALGORITHMS
-
-
-def test_registry_action_dims_are_the_tasks():
-    from torch_pepper.tasks import arm, bukin
-
-    assert TASKS["arm"].action_dim == arm.make_task().action_dim == 26
-    assert TASKS["bukin"].action_dim == bukin.make_task().action_dim == 2
-
-
-@pytest.mark.parametrize("name", sorted(TASKS))
-def test_every_task_module_has_the_run_entry_point(name):
-    params = inspect.signature(import_module(TASKS[name].module).run).parameters
-    for key, default in (("progress", True), ("resume", False), ("logger", None)):
-        assert params[key].kind is inspect.Parameter.KEYWORD_ONLY and params[key].default == default, key
-    for option in TASKS[name].options:
-        if not option.in_config:
-            assert option.name in params, option.name
 
 
 @pytest.mark.parametrize("name", sorted(TASKS))
@@ -104,18 +76,6 @@ def test_defaults_build_the_documented_run_config(name, tmp_path, monkeypatch):
     assert seen["options"] == ({"workers": 2} if name in ("nao", "arm") else {})
 
 
-def test_train_and_the_gym_command_share_their_defaults():
-    """One recommended algorithm and one feature kind, whichever way a user starts a gym run."""
-    from torch_pepper import train
-
-    params = inspect.signature(train).parameters
-    gym = TASKS["gym"].defaults
-    assert params["algorithm"].default == gym["algos"] == "pepper-adaptive"
-    assert params["features"].default == gym["features"] == "observation"
-
-
-# ---- start-up ------------------------------------------------------------------------------
-
 HEAVY = ("torch", "pybullet", "matplotlib", "torchrl", "tensordict")
 
 
@@ -147,8 +107,6 @@ def test_help_has_no_rest_markup(capsys):
     for text in texts:
         assert "``" not in text and ":data:" not in text and ":func:" not in text
 
-
-# ---- bad command lines: one line, exit 2, nothing written -----------------------------------
 
 BAD = [
     (["bukin", "--trials", "0"], "--trials"),
@@ -231,9 +189,6 @@ def test_out_is_not_writable(tmp_path, capsys):
     assert list(locked.iterdir()) == []
 
 
-# ---- --resume ------------------------------------------------------------------------------
-
-
 def broken_folders(tmp_path, finished):
     """name -> a folder with no usable checkpoint (made on first use)."""
     good = (finished / "checkpoint.pt").read_bytes()
@@ -290,9 +245,6 @@ def test_resume_accepts_the_runs_own_options(finished, capsys):
     assert after["algorithms"]["pepper"]["return_mean"] == before["algorithms"]["pepper"]["return_mean"]
 
 
-# ---- faults during the run -----------------------------------------------------------------
-
-
 def test_a_failing_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):
     episode, calls = BukinEnv.episode, []
 
@@ -313,7 +265,7 @@ def test_a_failing_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):
 
 
 def test_a_second_run_into_a_folder_in_use_is_one_line_and_exit_2(finished, capsys):
-    from test_faults import another_run_holds
+    from tests.helpers import another_run_holds
 
     with another_run_holds(finished) as pid:
         before = snapshot(finished)
@@ -339,9 +291,6 @@ def test_a_failed_new_run_beside_a_finished_one_does_not_offer_to_resume_that_on
     err = one_line(capsys)
     assert "simulator died" in err and "--resume" not in err  # it would continue the finished run
     assert snapshot(out) == snapshot(finished)  # the finished run's record stays
-
-
-# ---- loggers -------------------------------------------------------------------------------
 
 
 def test_csv_logger_writes_every_tasks_metrics(tmp_path):

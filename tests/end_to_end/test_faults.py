@@ -1,82 +1,39 @@
 """Faults during a run: a kill at a named moment (a forked child that dies like ``kill -9``,
-without clean-up, as it publishes a named file), then ``resume``; bad configurations; a
-failing run beside a finished one. A finished run's outputs are complete after any kill and
-resume, and nothing damages earlier results."""
+without clean-up, as it publishes a named file), then ``resume``; a failing algorithm, a
+simulator that turns NaN, a dying NAO worker. A finished run's outputs are complete after any
+kill and resume, and nothing damages earlier results."""
 
-import contextlib
+from __future__ import annotations
+
 import dataclasses
 import json
 import math
-import multiprocessing
 import os
+import signal
 from pathlib import Path
 
 import pytest
 import torch
 
-from torch_pepper.experiment import storage
-from torch_pepper.experiment import IterationHook, RunConfig, Task, run_task
-from torch_pepper.search import CMAESSearch, make_search
-from torch_pepper.experiment.storage import LOCK_NAME, TEMP_MARK, FolderInUseError, locked_folder
+from tests.helpers import (
+    DEFAULTS,
+    Interrupt,
+    config,
+    killed_while_publishing,
+    small_config,
+    temporaries,
+)
+from torch_pepper.envs.nao import (
+    NaoRolloutPool,
+)
+from torch_pepper.experiment import IterationHook, RunConfig, run_task, storage
 from torch_pepper.tasks import TASKS
 from torch_pepper.tasks import arm as arm_task
 from torch_pepper.tasks import bukin as bukin_task
+from torch_pepper.tasks import nao as nao_task
+from torch_pepper.tasks.arm import make_task
 
 torch.set_num_threads(1)
-
-KILLED = 137
-
-
-def killed_while_publishing(name: str, n: int, fn) -> None:
-    """Run ``fn()`` in a forked child that exits at once (``os._exit``: no ``except``, no
-    ``finally``, like ``kill -9``) when it is about to publish ``name`` for the ``n``-th time,
-    the file written to its temporary name."""
-
-    def child() -> None:
-        calls, publish = [0], storage._publish
-
-        def dying_publish(tmp, path):
-            if Path(path).name == name:
-                calls[0] += 1
-                if calls[0] == n:
-                    os._exit(KILLED)
-            publish(tmp, path)
-
-        storage._publish = dying_publish
-        try:
-            fn()
-        finally:
-            os._exit(0 if calls[0] < n else 1)
-
-    proc = multiprocessing.get_context("fork").Process(target=child)
-    proc.start()
-    proc.join()
-    assert proc.exitcode == KILLED, f"the run ended before its {n}-th {name}: make it longer"
-
-
-def _hold(folder: Path, held, release) -> None:
-    with locked_folder(folder):
-        held.set()
-        release.wait()
-
-
-@contextlib.contextmanager
-def another_run_holds(folder: Path):
-    """A live process holds ``folder``'s lock while the block runs; yields its pid."""
-    ctx = multiprocessing.get_context("fork")
-    held, release = ctx.Event(), ctx.Event()
-    proc = ctx.Process(target=_hold, args=(folder, held, release))
-    proc.start()
-    try:
-        assert held.wait(30), "the other process did not take the lock"
-        yield proc.pid
-    finally:
-        release.set()
-        proc.join()
-
-
-def temporaries(folder: Path) -> list[str]:
-    return sorted(p.name for p in folder.iterdir() if TEMP_MARK in p.name)
 
 
 def without_seconds(results: dict) -> dict:
@@ -156,11 +113,6 @@ class Keeper(IterationHook):
         self.last = dict(state["last"])
 
 
-def small_config(**kw) -> RunConfig:
-    return RunConfig(**dict(dict(algos=["pepper", "power-full"], trials=2, iterations=4, rollouts=6, elites=3,
-                                 latent_dim=2, init_variance=0.01, checkpoint_every=0.0), **kw))
-
-
 def test_resume_of_a_run_killed_after_its_last_checkpoint_restores_the_hook(tmp_path):
     def run():
         run_task(arm_task.make_task(num_joints=5, on_iteration=Keeper()), small_config(), tmp_path, progress=False)
@@ -186,13 +138,6 @@ def test_hook_state_is_checkpointed_between_algorithms(tmp_path):
     assert hook.last == {"pepper": 4, "power-full": 4}
 
 
-def test_resume_of_a_finished_run_rebuilds_a_corrupt_results_json(tmp_path):
-    results = run_task(arm_task.make_task(num_joints=5), small_config(), tmp_path, progress=False)
-    (tmp_path / "results.json").write_text('{"task": "arm", "algo')
-    again = run_task(arm_task.make_task(num_joints=5), small_config(), tmp_path, progress=False, resume=True)
-    assert again == results == json.loads((tmp_path / "results.json").read_text())  # seconds too
-
-
 def test_a_new_run_that_fails_at_once_keeps_the_finished_results(tmp_path):
     run_task(arm_task.make_task(num_joints=5), small_config(), tmp_path, progress=False)
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
@@ -203,75 +148,6 @@ def test_a_new_run_that_fails_at_once_keeps_the_finished_results(tmp_path):
     with pytest.raises(ValueError, match="latent"):
         run_task(arm_task.make_task(num_joints=5), small_config(latent_dim=6), tmp_path / "new", progress=False)
     assert "latent" in json.loads((tmp_path / "new" / "results.json").read_text())["error"]
-
-
-def test_resume_of_another_tasks_run_is_refused_before_anything_is_written(tmp_path):
-    cfg = small_config(algos=["pepper"], iterations=2)
-    bukin_task.run(RunConfig(**{**cfg.__dict__, "extra": {"temperature": 0.01}}), tmp_path, progress=False)
-    before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in tmp_path.iterdir()}
-    (tmp_path / f"results{TEMP_MARK}x1y2z3w4.json").write_text("{")  # not even this is removed
-    with pytest.raises(ValueError, match="'bukin' task, not 'arm'"):
-        run_task(arm_task.make_task(), RunConfig(**storage.load_checkpoint(tmp_path)["config"]), tmp_path,
-                 progress=False, resume=True)
-    after = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in tmp_path.iterdir() if TEMP_MARK not in p.name}
-    assert after == before and temporaries(tmp_path)
-
-
-@pytest.mark.parametrize("setting, value", [
-    ("trials", 0), ("trials", -1), ("iterations", -1), ("algos", []), ("algos", ["pepper", "pepper"]),
-    ("algos", ["nope"]), ("rollouts", 0), ("elites", 0), ("elites", 7), ("latent_dim", 0),
-    ("variance_floor", -1.0), ("variance_floor", 0.0), ("variance_floor", math.nan),
-    ("checkpoint_every", -1.0), ("checkpoint_every", math.nan), ("init_variance", 0.0),
-    ("init_variance", -1.0), ("init_variance", math.nan), ("init_variance", math.inf), ("device", "foo"),
-])
-def test_nonsensical_configurations_are_refused_by_name(setting, value):
-    with pytest.raises(ValueError, match=f"RunConfig.{setting}"):
-        small_config(**{setting: value})
-
-
-@pytest.mark.parametrize("s0", [0.0, -1.0, math.nan, math.inf])
-def test_cmaes_refuses_a_non_positive_initial_variance(s0):
-    with pytest.raises(ValueError, match="initial variance"):
-        CMAESSearch(torch.zeros(2, 3, 1), init_variance=s0, rollouts=6, elites=3, seed=0)
-    with pytest.raises(ValueError, match="init_variance"):
-        make_search("cmaes", action_dim=3, feature_dim=1, batch_shape=(2,), rollouts=6, elites=3, init_variance=s0)
-
-
-def test_a_hook_without_state_is_refused():
-    with pytest.raises(TypeError, match="state_dict"):
-        Task(name="t", env=None, action_dim=1, feature_dim=1, on_iteration=lambda *a: None)
-
-
-def test_a_setting_changed_after_the_config_was_made_is_checked_when_the_run_starts(tmp_path):
-    cfg = small_config()
-    cfg.trials = 0
-    with pytest.raises(ValueError, match="RunConfig.trials"):
-        run_task(arm_task.make_task(num_joints=5), cfg, tmp_path / "a", progress=False)
-    assert not (tmp_path / "a").exists()
-
-
-def test_a_second_run_into_a_folder_in_use_is_refused_and_leaves_it_alone(tmp_path):
-    run_task(arm_task.make_task(num_joints=5), small_config(), tmp_path, progress=False)
-    with another_run_holds(tmp_path) as pid:
-        before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
-        for resume in (False, True):
-            with pytest.raises(FolderInUseError, match=f"in use by the run of process {pid}") as caught:
-                run_task(arm_task.make_task(num_joints=5), small_config(), tmp_path, progress=False, resume=resume)
-            assert isinstance(caught.value, RuntimeError) and "\n" not in str(caught.value)
-        assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
-    assert not (tmp_path / LOCK_NAME).exists()  # the other process removed its lock at its end
-
-
-def test_the_lock_of_a_killed_run_is_taken_over_with_a_warning(tmp_path):
-    def run():
-        run_task(arm_task.make_task(num_joints=5), small_config(), tmp_path, progress=False)
-
-    killed_while_publishing("checkpoint.pt", 2, run)
-    dead = int((tmp_path / LOCK_NAME).read_text())
-    with pytest.warns(RuntimeWarning, match=f"left by process {dead}, which is no longer running") as caught:
-        run_task(arm_task.make_task(num_joints=5), small_config(), tmp_path, progress=False, resume=True)
-    assert len([w for w in caught if "no longer running" in str(w.message)]) == 1
-    assert not (tmp_path / LOCK_NAME).exists()
 
 
 class NaNRewards:
@@ -304,3 +180,65 @@ def test_a_run_failing_on_nan_rewards_writes_strict_json_with_null(tmp_path):
     entry = record["algorithms"]["pepper"]
     assert "error" in record and entry["partial"] is True
     assert entry["return_mean"][0] > 0 and entry["return_mean"][1] is None and entry["final"]["return"] == [None, None]
+
+
+class Crash(Interrupt):
+    def __call__(self, algo, iteration, search, td):
+        if algo == self.algo and iteration == self.at:
+            raise RuntimeError("simulator died")
+
+
+def test_a_failing_algorithm_leaves_its_results_so_far(tmp_path):
+    with pytest.raises(RuntimeError, match="simulator died"):
+        run_task(make_task(num_joints=5, on_iteration=Crash("cmaes", 4)), config(), tmp_path, progress=False)
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["error"] == "RuntimeError: simulator died"
+    assert len(res["algorithms"]["pepper"]["return_mean"]) == 11 and "partial" not in res["algorithms"]["pepper"]
+    cut = res["algorithms"]["cmaes"]
+    assert cut["partial"] is True and cut["iterations_done"] == 3 and len(cut["return_mean"]) == 4
+
+
+def test_dead_worker_is_retried_then_reported(tmp_path, monkeypatch, capfd):
+    """A worker death is recovered once (fresh workers, the episodes re-run) with a warning on
+    stderr; deaths at every try stop the run with the results so far saved and a RuntimeError
+    naming the worker and what it was doing."""
+    cfg = RunConfig(algos=["pepper"], trials=1, iterations=2, rollouts=4, elites=2,
+                    latent_dim=DEFAULTS["latent_dim"], init_variance=DEFAULTS["init_variance"],
+                    variance_floor=DEFAULTS["variance_floor"])
+    original, original_send = NaoRolloutPool.episode, NaoRolloutPool._send
+    calls, killed = [], []
+
+    def kill(pool, i):
+        killed.append(pool.worker_pids[i])
+        os.kill(killed[-1], signal.SIGKILL)
+        pool.worker_processes[i].join(5)
+
+    def send(self, i, msg, doing):
+        original_send(self, i, msg, doing)
+        if len(calls) == 2 and msg[0] == "episodes" and i == 1:
+            kill(self, 1)  # just sent its two episodes: it dies while simulating them
+
+    def dying(self, theta):
+        calls.append(1)
+        # call 1: the mean before any update (works); 2: iteration 1's rollouts (worker 1 dies
+        # mid-episode, the retry 3 works: recovered); 4 and its retry 5: the mean after
+        # iteration 1 (worker 1 found dead both times)
+        if len(calls) in (4, 5):
+            self.start(theta[..., 0, 0].numel())
+            kill(self, 1)
+        return original(self, theta)
+
+    monkeypatch.setattr(NaoRolloutPool, "episode", dying)
+    monkeypatch.setattr(NaoRolloutPool, "_send", send)
+    with pytest.raises(RuntimeError, match=r"NaoRolloutPool worker 1 \(pid \d+, exit code -9\) died while idle "
+                                           r"between calls \(found dead before standing by") as err:
+        nao_task.run(cfg, tmp_path, progress=False, workers=2)
+    assert len(calls) == 5 and f"pid {killed[-1]}," in str(err.value)
+    warnings = [line for line in capfd.readouterr().err.splitlines() if line.startswith("warning: ")]
+    assert len(warnings) == 2, warnings  # calls 2 and 4 were retried, call 5 was the last try
+    assert (f"NaoRolloutPool worker 1 (pid {killed[0]}, exit code -9) died while simulating episodes 2-3 of 4"
+            in warnings[0]) and "fresh workers (1 retry left)" in warnings[0]
+    assert f"worker 1 (pid {killed[1]}, exit code -9) died while idle" in warnings[1]
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert f"worker 1 (pid {killed[-1]}" in res["error"] and res["algorithms"]["pepper"]["partial"] is True
+    assert len(res["algorithms"]["pepper"]["return_mean"]) == 1  # iteration 0 was recorded
