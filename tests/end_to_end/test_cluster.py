@@ -10,31 +10,12 @@ from pathlib import Path
 import pytest
 import torch
 
-ray = pytest.importorskip("ray", reason="the [ray] extra is not installed")
-
-from ray.cluster_utils import Cluster  # noqa: E402
+pytest.importorskip("ray", reason="the [ray] extra is not installed")
 
 from torch_pepper.experiment import RunConfig, run_task  # noqa: E402
 from torch_pepper.tasks.arm import FinalMeans, make_task  # noqa: E402
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def cluster():
-    """Two nodes of one CPU each, on this machine."""
-    nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
-    nodes.add_node(num_cpus=1)
-    # the workers import this file's hooks as pytest's driver does
-    here = Path(__file__).resolve().parent
-    path = os.pathsep.join([str(here), *map(str, here.parents)][:3])
-    ray.init(address=nodes.address, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": path}})
-    try:
-        yield "auto"  # the driver is connected: "auto" joins that cluster
-    finally:
-        ray.shutdown()
-        nodes.shutdown()
 
 
 def config(**kw):
@@ -69,35 +50,35 @@ def run(out, cfg, hook, **where):
     return run_task(build(), cfg, out, progress=False, make_task=build, **where)
 
 
-def test_the_cluster_gives_the_local_pools_results(tmp_path, cluster):
+def test_the_cluster_gives_the_local_pools_results(tmp_path, ray_cluster):
     cfg = config()
     here, there = FinalMeans(cfg.iterations, cfg.trials), FinalMeans(cfg.iterations, cfg.trials)
     local = run(tmp_path / "local", cfg, here, workers=2)
-    remote = run(tmp_path / "ray", cfg, there, cluster=cluster)
+    remote = run(tmp_path / "ray", cfg, there, cluster=ray_cluster)
     assert without_seconds(remote) == without_seconds(local)
     for algo in cfg.algos:  # the hook's state came back from the Ray workers too
         assert torch.equal(there.means[algo], here.means[algo])
     assert not list((tmp_path / "ray").glob("checkpoint.*.pt"))
 
 
-def test_a_killed_worker_loses_nothing(tmp_path, cluster):
+def test_a_killed_worker_loses_nothing(tmp_path, ray_cluster):
     cfg = config()
     local = run(tmp_path / "local", cfg, FinalMeans(cfg.iterations, cfg.trials), workers=2)
     hook = Stop(cfg.iterations, cfg.trials, "cmaes", 4, tmp_path / "killed", "kill")
     with pytest.warns(RuntimeWarning, match=r"worker running \('cmaes', \(\d, \d\)\) died; Ray runs it again"):
-        remote = run(tmp_path / "ray", cfg, hook, cluster=cluster)
+        remote = run(tmp_path / "ray", cfg, hook, cluster=ray_cluster)
     assert hook.marker.exists()
     assert without_seconds(remote) == without_seconds(local)
 
 
-def test_a_run_started_locally_resumes_on_the_cluster(tmp_path, cluster):
+def test_a_run_started_locally_resumes_on_the_cluster(tmp_path, ray_cluster):
     cfg = config()
     full = run(tmp_path / "full", cfg, FinalMeans(cfg.iterations, cfg.trials), workers=1)
     hook = Stop(cfg.iterations, cfg.trials, "cmaes", 3, tmp_path / "died", "raise")
     with pytest.raises(RuntimeError, match="simulator died"):
         run(tmp_path / "cut", cfg, hook, workers=2)
     assert json.loads((tmp_path / "cut" / "results.json").read_text())["error"] == "RuntimeError: simulator died"
-    resumed = run(tmp_path / "cut", cfg, hook, cluster=cluster, resume=True)
+    resumed = run(tmp_path / "cut", cfg, hook, cluster=ray_cluster, resume=True)
     assert without_seconds(resumed) == without_seconds(full)
 
 

@@ -310,8 +310,9 @@ def main(argv: list[str] | None = None) -> int:
         with locked_folder(out):  # the figures too: the run's last files
             run = spec.load()
             logger = make_logger(args.logger, out, spec.name)
-            run(cfg, out, progress=not args.no_progress, resume=resume, logger=logger, cluster=args.cluster,
-                **options)
+            if args.cluster is not None:  # the run's place, not its configuration: a resume may move it
+                options["cluster"] = args.cluster
+            run(cfg, out, progress=not args.no_progress, resume=resume, logger=logger, **options)
     except FolderInUseError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 2

@@ -68,12 +68,17 @@ class NaoRayPool(NaoRolloutPool):
 
         return ray.remote(num_cpus=1, max_restarts=0)(_Simulator).remote(self.settings)
 
-    def _simulate(self, padded: torch.Tensor, m: int, doing: list[str]) -> list[TensorDict]:
-        import ray
-
+    def _ensure(self, m: int) -> None:
+        """Actors running, for episodes of ``m`` robots each (they build their simulators at
+        the first call of that size)."""
         if not self._actors:
             self._actors = [self._actor() for _ in range(self.workers)]
         self._batch = m  # the actors keep simulators of the largest call's size, as the local workers do
+
+    def _simulate(self, padded: torch.Tensor, m: int, doing: list[str]) -> list[TensorDict]:
+        import ray
+
+        self._ensure(m)
         calls = {i: self._actors[i].episodes.remote(padded[i]) for i in range(self.workers)}
         parts: dict[int, TensorDict] = {}
         lost = 0
@@ -104,4 +109,4 @@ class NaoRayPool(NaoRolloutPool):
 
         for actor in self._actors:
             ray.kill(actor)
-        self._actors = []
+        self._actors, self._batch = [], None
