@@ -1,6 +1,7 @@
-"""A run on a Ray cluster of two nodes (``run_task(cluster=...)``): the results of the local
-pool for the same split, a killed worker's unit run again with nothing lost, and a run
-started locally resumed on the cluster."""
+"""Runs on a Ray cluster of two nodes: ``run_task(cluster=...)`` gives the results of the local
+pool for the same split, a killed worker's unit runs again with nothing lost, and a run
+started locally resumes on the cluster; NAO's episodes on Ray actors (``NaoRayPool``) are
+the local pool's, also after an actor died."""
 
 import json
 import os
@@ -10,12 +11,35 @@ from pathlib import Path
 import pytest
 import torch
 
-pytest.importorskip("ray", reason="the [ray] extra is not installed")
+ray = pytest.importorskip("ray", reason="the [ray] extra is not installed")
 
+from ray.cluster_utils import Cluster  # noqa: E402
+
+from torch_pepper.envs.nao import NaoRolloutPool  # noqa: E402
+from torch_pepper.envs.nao.ray_pool import NaoRayPool  # noqa: E402
 from torch_pepper.experiment import RunConfig, run_task  # noqa: E402
 from torch_pepper.tasks.arm import FinalMeans, make_task  # noqa: E402
 
 torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """A Ray cluster of two nodes with one CPU each, on this machine, this process connected
+    to it (the tests pass ``"auto"`` to join it); shut down after this module's tests, so
+    that its processes leave the rest of the suite alone."""
+    nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    nodes.add_node(num_cpus=1)
+    # the workers import the tests' own hooks as pytest's process does: the repository on their path
+    root = Path(__file__).resolve().parents[2]
+    path = os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    ray.init(address=nodes.address, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": path}})
+    try:
+        yield "auto"
+    finally:
+        ray.shutdown()
+        nodes.shutdown()
 
 
 def config(**kw):
@@ -86,3 +110,24 @@ def test_a_cluster_that_is_not_one_is_refused_before_anything_is_written(tmp_pat
     with pytest.raises(ValueError, match="ray://HOST:PORT"):
         run(tmp_path / "x", config(), None, cluster="slurm")
     assert not (tmp_path / "x").exists()
+
+
+def test_ray_actors_play_the_local_pools_episodes_and_replace_a_dead_one(ray_cluster):
+    g = torch.Generator().manual_seed(0)
+    draws = [0.1 * torch.randn(6, 26, 2, generator=g) for _ in range(3)] + [torch.zeros(1, 26, 2)]
+    with NaoRolloutPool(2) as local:
+        expected = [local.episode(theta) for theta in draws]
+    pool = NaoRayPool(ray_cluster, 2)
+    try:
+        played = [pool.episode(draws[0]), pool.episode(draws[1])]
+        pool.kill_actor(0)
+        with pytest.warns(RuntimeWarning, match="actor 0 died while simulating episodes 0-2 of 6; a fresh actor"):
+            played.append(pool.episode(draws[2]))
+        played.append(pool.episode(draws[3]))  # a smaller call: the mean policy's evaluation
+    finally:
+        pool.close()
+    for want, got in zip(expected, played):
+        assert got.batch_size == want.batch_size
+        assert set(got.keys(True, True)) == set(want.keys(True, True))
+        for key in want.keys(True, True):
+            assert torch.equal(got[key], want[key]), key
