@@ -19,7 +19,7 @@ import queue as queues
 from collections.abc import Callable, Hashable, Mapping
 from typing import Any
 
-__all__ = ["ProcessPool", "Unit"]
+__all__ = ["ProcessPool", "Unit", "set_worker_threads"]
 
 #: a unit of work: called in a worker as ``unit(report)``, returns its result
 Unit = Callable[[Callable[[Any], None]], Any]
@@ -27,15 +27,21 @@ Unit = Callable[[Callable[[Any], None]], Any]
 _NEWS = None  # a worker's queue to the parent (the Pool's initializer sets it)
 
 
-def _start_worker(news, threads: int) -> None:
-    global _NEWS
+def set_worker_threads(threads: int) -> None:
+    """A worker's numerics as the command line sets them: ``threads`` torch and BLAS threads,
+    denormals flushed (far-off Gaussian features are float32 denormals: 8x slower matmuls)."""
     import torch
     from threadpoolctl import threadpool_limits
 
-    _NEWS = news
     torch.set_num_threads(threads)
     threadpool_limits(threads)
-    torch.set_flush_denormal(True)  # as the command line does: far-off features are denormals
+    torch.set_flush_denormal(True)
+
+
+def _start_worker(news, threads: int) -> None:
+    global _NEWS
+    _NEWS = news
+    set_worker_threads(threads)
 
 
 def _call(key: Hashable, unit: Unit, parent: int) -> Any:

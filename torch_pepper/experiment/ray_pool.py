@@ -53,12 +53,9 @@ def connect(cluster: str) -> None:
 
 
 def _call(key: Hashable, unit, queue, threads: int) -> Any:
-    import torch
-    from threadpoolctl import threadpool_limits
+    from .pool import set_worker_threads
 
-    torch.set_num_threads(threads)
-    threadpool_limits(threads)
-    torch.set_flush_denormal(True)  # as the command line does: far-off features are denormals
+    set_worker_threads(threads)
     queue.put((key, _STARTED, os.getpid()))
     return unit(lambda news: queue.put((key, news, None)))
 
