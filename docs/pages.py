@@ -13,8 +13,10 @@ and this script rewrites what lies between them from ``docs/results/*.json``::
     python docs/pages.py --check    # exit 1 (naming each) where a page differs from the files
     python docs/pages.py extract RUN/results.json docs/results/NAME.json \\
         --command "python -m torch_pepper arm ..." --commit 8fdcb45 [--checkpoints 1,10,19,50,100,200]
+    python docs/pages.py curves OUT.png RUN1/results.json[=LABEL] RUN2/results.json ...
 
-``extract`` keeps of a run's ``results.json`` what the tables show: its config, and per
+``curves`` draws the learning curves of several runs of one task in one figure (with
+``torch_pepper.plotting.plot_curves``; LABEL renames a run's one algorithm). ``extract`` keeps of a run's ``results.json`` what the tables show: its config, and per
 algorithm each curve at the checkpoints, the final per-trial values and the seconds. A
 result file records the command that made it and the commit it ran at; files marked
 ``"recorded"`` hold numbers of earlier runs whose ``results.json`` was not kept, copied from
@@ -301,9 +303,30 @@ def markers(text: str) -> list[tuple[str, str]]:
             + [("help", m["name"]) for m in HELP.finditer(text)])
 
 
+def curves(dst: Path, sources: list[str]) -> None:
+    """One figure of the learning curves of several runs' results.json (the first one's config)."""
+    from torch_pepper.plotting import plot_curves
+
+    merged = None
+    for src in sources:
+        path, _, label = src.partition("=")
+        run = json.loads(Path(path).read_text())
+        if label:
+            (entry,) = run["algorithms"].values()
+            run["algorithms"] = {label: entry}
+        if merged is None:
+            merged = run
+        else:
+            merged["algorithms"].update(run["algorithms"])
+    plot_curves(merged, dst, ylabel="return of the mean policy")
+
+
 def main(argv=None) -> int:
     if argv is None:
         argv = sys.argv[1:]
+    if argv[:1] == ["curves"]:
+        curves(Path(argv[1]), argv[2:])
+        return 0
     if argv[:1] == ["extract"]:
         p = argparse.ArgumentParser(prog="pages.py extract")
         p.add_argument("src", type=Path)
