@@ -205,7 +205,21 @@ def t_nao_adaptive() -> str:
     return _table(["seed", "successes after 1 / 2 / 3 / 4 / 5", "mean policies fallen at 5", "seconds"], rows)
 
 
+def t_nao_peers() -> str:
+    """The first five NAO iterations of every algorithm: pepper-adaptive's from its run at seed 0,
+    the others as recorded."""
+    e = load("nao_adaptive_s0")["algorithms"]["pepper-adaptive"]
+    s = e["successes"]
+    own = ["pepper-adaptive", " / ".join(str(s[str(i)]) for i in range(1, 6)),
+           f"{round(e['fallen_mean'][5] * len(e['final']['return']))}", f"{e['seconds']:.0f} (a loaded host)"]
+    r = load("nao_earlier")["peers"]
+    return _table(r["header"], [own] + r["rows"])
+
+
 TABLES = {
+    "nao-peers": t_nao_peers,
+    "nao-thirty": lambda: _recorded("nao_earlier", "thirty"),
+    "nao-variants": lambda: _recorded("nao_earlier", "variants"),
     "arm": lambda: _curve_table("arm", THESIS),
     "arm-all": lambda: _curve_table("arm_all", seconds=True),
     "arm-variances": t_arm_variances,
