@@ -248,7 +248,16 @@ def _bukin_value(algo: str, what: str) -> str:
     return f"{sum(a < 10 for a in e['final']['angle_deg'])} of {len(f)}"
 
 
+def _adaptive_std_range(it: int) -> str:
+    """The range over s0 = 5, 15, 60 deg^2 of pepper-adaptive's std over trials at ``it``."""
+    entries = [load("arm_adaptive_5"), load("arm_all"), load("arm_adaptive_60")]
+    vals = sorted(_at(r["algorithms"]["pepper-adaptive"], "return_std", it) for r in entries)
+    return f"{vals[0]:.1f}-{vals[-1]:.1f}"
+
+
 VALUES = {
+    "arm.adaptive.std.19": lambda: _adaptive_std_range(19),
+    "arm.adaptive.std.200": lambda: _adaptive_std_range(200),
     "arm.pepper.200": lambda: _arm("pepper", 200),
     "arm.baselines.200": lambda: "{:.1f}-{:.1f}".format(*sorted(
         _at(load("arm")["algorithms"][a], "return_mean", 200) for a in THESIS if not a.startswith("pepper"))[-2:]),
