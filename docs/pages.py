@@ -273,14 +273,20 @@ VALUES = {
 }
 
 
+IP_VALUE = re.compile(r"(ip_[\w-]+)\.(\d+)")
 ARM_VALUE = re.compile(r"arm(5|15|60)\.([\w-]+)\.(\d+)")
 
 
 def render_value(name: str) -> str:
-    """One marked value: a name of :data:`VALUES`, or ``armS.ALGO.IT`` (the arm's mean return
-    of ALGO at iteration IT from s0 = S deg^2, one decimal)."""
+    """One marked value: a name of :data:`VALUES`, ``armS.ALGO.IT`` (the arm's mean return
+    of ALGO at iteration IT from s0 = S deg^2, one decimal) or ``ip_RUN.IT`` (the mean return
+    at iteration IT of the InvertedPendulum run docs/results/ip_RUN.json)."""
     if name in VALUES:
         return VALUES[name]()
+    m = IP_VALUE.fullmatch(name)
+    if m is not None:
+        e = next(iter(load(m[1])["algorithms"].values()))
+        return f"{_at(e, 'return_mean', int(m[2])):.0f}"
     m = ARM_VALUE.fullmatch(name)
     if m is None:
         raise KeyError(f"no renderer for value {name!r}")
