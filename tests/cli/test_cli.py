@@ -73,7 +73,8 @@ def test_defaults_build_the_documented_run_config(name, tmp_path, monkeypatch):
                                 "temperature": None, "space": None}),
     }[name]
     assert seen["cfg"] == expected
-    assert seen["options"] == ({"workers": 2} if name in ("nao", "arm") else {})
+    assert seen["options"] == {"arm": {"workers": 2, "cluster": None}, "nao": {"workers": 2, "cluster": None},
+                               "bukin": {"cluster": None}, "gym": {}}[name]
 
 
 HEAVY = ("torch", "pybullet", "matplotlib", "torchrl", "tensordict")

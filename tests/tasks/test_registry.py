@@ -25,7 +25,7 @@ def test_registry_action_dims_are_the_tasks():
 @pytest.mark.parametrize("name", sorted(TASKS))
 def test_every_task_module_has_the_run_entry_point(name):
     params = inspect.signature(import_module(TASKS[name].module).run).parameters
-    for key, default in (("progress", True), ("resume", False), ("logger", None), ("cluster", None)):
+    for key, default in (("progress", True), ("resume", False), ("logger", None)):
         assert params[key].kind is inspect.Parameter.KEYWORD_ONLY and params[key].default == default, key
     for option in TASKS[name].options:
         if not option.in_config:

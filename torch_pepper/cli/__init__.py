@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 from ..experiment.loggers import LOGGERS, check_logger
-from ..experiment.ray_pool import CLUSTER_HELP, check_cluster
 from ..names import ALGORITHMS, PEERS, installed, missing_extra
 from .play import PLAY, add_play, play
 from ..tasks import COMMON_DEFAULTS, TASKS, TaskSpec, number_above, whole_number
@@ -66,13 +65,6 @@ def _seconds(text: str) -> float:
     if not (math.isfinite(value) and value >= 0):
         raise argparse.ArgumentTypeError(f"expected a finite number of seconds >= 0, got {text!r}")
     return value
-
-
-def _cluster(text: str) -> str:
-    try:
-        return check_cluster(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 class _Version(argparse.Action):
@@ -133,8 +125,7 @@ def _add_task(sub, spec: TaskSpec) -> None:
         "(0: after every iteration)", type=_seconds, metavar="S")
     add("--logger", "torchrl logger for the per-iteration metrics (written under the output folder)",
         choices=LOGGERS)
-    add("--cluster", f"run on a Ray cluster: {CLUSTER_HELP}; the same results as the local processes for the same "
-        "split of work", type=_cluster, metavar="WHERE")
+
     for option in spec.options:
         if option.positional:  # optional only for --resume: checked in _prepare
             p.add_argument(option.name, nargs="?", default=None, type=option.parse, metavar=option.metavar,
@@ -310,8 +301,6 @@ def main(argv: list[str] | None = None) -> int:
         with locked_folder(out):  # the figures too: the run's last files
             run = spec.load()
             logger = make_logger(args.logger, out, spec.name)
-            if args.cluster is not None:  # the run's place, not its configuration: a resume may move it
-                options["cluster"] = args.cluster
             run(cfg, out, progress=not args.no_progress, resume=resume, logger=logger, **options)
     except FolderInUseError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)

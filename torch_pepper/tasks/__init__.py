@@ -26,7 +26,8 @@ from typing import Any
 
 from ..names import COMPARISON, DEFAULT_ALGORITHM, DEFAULT_FEATURES, FEATURE_KINDS, SPACES, WEIGHTINGS
 
-__all__ = ["TASKS", "COMMON_DEFAULTS", "TaskOption", "TaskSpec", "number_above", "one_of", "whole_number"]
+__all__ = ["CLUSTER", "TASKS", "COMMON_DEFAULTS", "TaskOption", "TaskSpec", "cluster_address", "number_above",
+           "one_of", "whole_number"]
 
 
 def number_above(low: float) -> Callable[[str], float]:
@@ -115,6 +116,26 @@ class TaskOption:
         return self.name if self.positional else "--" + self.name.replace("_", "-")
 
 
+def cluster_address(text: str) -> str:
+    """A parser of ``--cluster`` (``ray``, ``auto`` or ``ray://HOST:PORT``; for ``argparse``'s ``type=``).
+
+    >>> cluster_address("auto")
+    'auto'
+    """
+    from ..experiment.ray_pool import check_cluster  # the standard library only, until a run
+
+    try:
+        return check_cluster(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+#: ``--cluster``: where a task's run goes (not its configuration: a resume may move it).
+CLUSTER = TaskOption("cluster", cluster_address, "run on a Ray cluster: ray (start Ray on this machine), auto (join "
+                     "the cluster this machine is part of) or ray://HOST:PORT; the same results as the local "
+                     "processes for the same split of work", in_config=False, metavar="WHERE")
+
+
 @dataclass(frozen=True)
 class TaskSpec:
     """One command of ``torch-pepper``.
@@ -173,6 +194,7 @@ ARM = TaskSpec(
     options=(
         TaskOption("workers", whole_number(1), "processes running the algorithms side by side (the results "
                    "equal one process's)", in_config=False, metavar="N"),
+        CLUSTER,
     ),
 )
 
@@ -200,8 +222,9 @@ NAO = TaskSpec(
         workers=2,
     )),
     options=(
-        TaskOption("workers", whole_number(0), "pybullet worker processes (0 or 1: none, in this process)",
-                   in_config=False, metavar="N"),
+        TaskOption("workers", whole_number(0), "pybullet worker processes (0 or 1: none, in this process; with "
+                   "--cluster, Ray actors)", in_config=False, metavar="N"),
+        CLUSTER,
     ),
 )
 
@@ -232,6 +255,7 @@ BUKIN = TaskSpec(
     options=(
         TaskOption("temperature", number_above(0.0), "lambda of the reward exp(-lambda f)", in_config=True,
                    metavar="LAMBDA"),
+        CLUSTER,
     ),
 )
 

@@ -19,17 +19,12 @@ from ..modules.saved_policy import MeanPolicyActor, load_policy
 FRAMES = 8
 
 
-def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, cluster: str | None = None) -> dict:
+def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -> dict:
     """Train every algorithm of ``cfg`` on ``cfg.extra["env_id"]``; see the module docstring.
 
     ``cfg.extra``: ``env_id`` and :class:`~torch_pepper.experiment.train.TrainConfig`'s own
     settings (``features``, ``max_steps``, ``weighting``, ``temperature``, ``space``, ...).
     """
-    if cluster is not None:
-        from ..envs.rollouts import EnvSetupError
-
-        raise EnvSetupError("torch-pepper gym steps its episodes in this machine's vector envs: --cluster is for "
-                            "arm, bukin and nao")
     os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders offscreen, without a display
     from ..envs.gym import GymFactory
     from ..experiment.train import TrainConfig, train
