@@ -25,7 +25,7 @@ from .pibb import PIBBSearch
 __all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "COMPARISON", "PI2_COVARIANCES", "PI2_CREDITS", "REGISTRY",
            "Algorithm", "make_search"]
 
-#: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see the README): the run's
+#: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see docs/peers.md): the run's
 #: PePPER (its ``latent_dim``, diagonal noise) with REPS weighting of all rollouts under this
 #: KL bound (credited as the task says, :attr:`SearchSettings.credit`), the exploration
 #: measured from halfway between the old and the new mean, and cumulative step-size
