@@ -20,7 +20,7 @@ _EXPORTS = {
     "PePPERLoss": ".objectives",
     "PoWERLoss": ".objectives",
     "train": ".experiment.train",
-    "load_policy": ".modules.saved_policy",
+    "load_policy": ".envs.saved_policy",
     "split_episodes": ".envs.episode_split",
 }
 

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from ..tasks import whole_number
 
-__all__ = ["GIF_FRAMES", "PLAY", "add_play", "play"]
+__all__ = ["GIF_FRAMES", "PLAY", "add_play", "play", "save_video"]
 
 PROG = "torch-pepper"
 
@@ -40,8 +41,8 @@ def play(args) -> int:
     import torch
 
     from ..envs.rollouts import EnvSetupError
-    from ..envs.playback import play_episodes, save_video
-    from ..modules.saved_policy import load_policy
+    from ..envs.playback import play_episodes
+    from ..envs.saved_policy import load_policy
 
     torch.set_num_threads(1)
     try:
@@ -63,3 +64,18 @@ def play(args) -> int:
         path = save_video(args.folder / name, [f for e in played for f in e.frames.values()], played[0].fps / every)
         print(f"frames in {path}")
     return 0
+
+
+def save_video(path: Path, frames: Sequence, fps: float) -> Path:
+    """Write ``frames`` (``(H, W, 3)`` uint8 each) as an animated GIF at ``fps`` frames per
+    second (atomically); returns ``path``."""
+    from PIL import Image
+
+    from ..experiment.storage import atomic_save
+
+    if not frames:
+        raise ValueError("save_video needs at least one frame")
+    images = [Image.fromarray(f) for f in frames]
+    atomic_save(lambda tmp: images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                                           duration=round(1000 / fps), loop=0), path)
+    return Path(path)

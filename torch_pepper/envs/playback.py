@@ -5,18 +5,16 @@ its return and, if asked, its frames (:func:`play_episodes`): what ``torch-peppe
 from __future__ import annotations
 
 import os
-from collections.abc import Container, Sequence
+from collections.abc import Container
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
 
 from ..envs.gym import GymFactory
-from ..modules.saved_policy import MeanPolicyActor
-from ..experiment.storage import atomic_save
+from .saved_policy import MeanPolicyActor
 
-__all__ = ["Episode", "play_episodes", "save_video"]
+__all__ = ["Episode", "play_episodes"]
 
 
 @dataclass
@@ -65,16 +63,3 @@ def play_episodes(env_id: str, actor: MeanPolicyActor, *, episodes: int, seed: i
             env.close()
         played.append(Episode(float(td.get(("next", "reward")).double().sum()), td.shape[-1], seed + i, frames, fps))
     return played
-
-
-def save_video(path: Path, frames: Sequence, fps: float) -> Path:
-    """Write ``frames`` (``(H, W, 3)`` uint8 each) as an animated GIF at ``fps`` frames per
-    second (atomically); returns ``path``."""
-    from PIL import Image
-
-    if not frames:
-        raise ValueError("save_video needs at least one frame")
-    images = [Image.fromarray(f) for f in frames]
-    atomic_save(lambda tmp: images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                                           duration=round(1000 / fps), loop=0), path)
-    return Path(path)

@@ -21,35 +21,11 @@ import warnings
 from collections.abc import Callable, Hashable, Mapping
 from typing import Any
 
-__all__ = ["CLUSTER_HELP", "RayPool", "check_cluster", "connect"]
+from ..cluster import connect
 
-CLUSTER_HELP = ("ray (start Ray on this machine), auto (join the Ray cluster this machine is part of), or "
-                "ray://HOST:PORT (join that cluster's client server)")
+__all__ = ["RayPool"]
 
 _STARTED = "__started__"  # the news a unit sends first, with its process id
-
-
-def check_cluster(cluster: str) -> str:
-    """``cluster`` if it is ``"ray"``, ``"auto"`` or ``"ray://HOST:PORT"``, else a ValueError
-    that lists the choices; and a ValueError naming the extra if Ray is not installed."""
-    import importlib.util
-
-    if not isinstance(cluster, str) or not (cluster in ("ray", "auto") or cluster.startswith("ray://")):
-        raise ValueError(f"cluster must be {CLUSTER_HELP}; got {cluster!r}")
-    if importlib.util.find_spec("ray") is None:
-        raise ValueError("a Ray cluster needs the ray package: pip install 'torch-pepper[ray]'")
-    return cluster
-
-
-def connect(cluster: str) -> None:
-    """Connect this process to ``cluster`` (see :func:`check_cluster`) unless it already is."""
-    import ray
-
-    check_cluster(cluster)
-    if ray.is_initialized():
-        return
-    address = None if cluster == "ray" else cluster
-    ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
 
 
 def _call(key: Hashable, unit, queue, threads: int) -> Any:

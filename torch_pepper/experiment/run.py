@@ -9,10 +9,11 @@ from typing import Any
 
 import torch
 
+from ..cluster import check_cluster
 from .config import RunConfig
 from .loop import run_algorithm
 from .pool import ProcessPool
-from .ray_pool import RayPool, check_cluster
+from .ray_pool import RayPool
 from .results import config_dict
 from .storage import (
     Throttle,

@@ -1,8 +1,7 @@
 """The torch modules: the policies with their per-episode exploration (:class:`PePPERPolicy`,
 :class:`PoWERPolicy` and PoWER's covariance kinds), the actor that plays them in TorchRL
 (:class:`EpisodicActor`), the rule that grows and prunes PePPER's latent dims
-(:class:`LatentDimRule`), the thesis's time features (:class:`GaussianTimeFeatures`), and a
-saved run's mean policy (:mod:`.saved_policy`, :func:`torch_pepper.load_policy`)."""
+(:class:`LatentDimRule`) and the thesis's time features (:class:`GaussianTimeFeatures`)."""
 
 from .actor import EpisodicActor
 from .covariances import power_covariance

@@ -24,6 +24,7 @@ from importlib import import_module
 from types import MappingProxyType
 from typing import Any
 
+from ..cluster import CLUSTER_HELP, check_cluster
 from ..names import COMPARISON, DEFAULT_ALGORITHM, DEFAULT_FEATURES, FEATURE_KINDS, SPACES, WEIGHTINGS
 
 __all__ = ["CLUSTER", "TASKS", "COMMON_DEFAULTS", "TaskOption", "TaskSpec", "cluster_address", "number_above",
@@ -122,8 +123,6 @@ def cluster_address(text: str) -> str:
     >>> cluster_address("auto")
     'auto'
     """
-    from ..experiment.ray_pool import check_cluster  # the standard library only, until a run
-
     try:
         return check_cluster(text)
     except ValueError as exc:
@@ -131,9 +130,8 @@ def cluster_address(text: str) -> str:
 
 
 #: ``--cluster``: where a task's run goes (not its configuration: a resume may move it).
-CLUSTER = TaskOption("cluster", cluster_address, "run on a Ray cluster: ray (start Ray on this machine), auto (join "
-                     "the cluster this machine is part of) or ray://HOST:PORT; the same results as the local "
-                     "processes for the same split of work", in_config=False, metavar="WHERE")
+CLUSTER = TaskOption("cluster", cluster_address, f"run on a Ray cluster: {CLUSTER_HELP}; the same results as the "
+                     "local processes for the same split of work", in_config=False, metavar="WHERE")
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from ..modules.saved_policy import MeanPolicyActor, load_policy
+from ..envs.saved_policy import MeanPolicyActor, load_policy
 
 #: frames in ``frames.png``
 FRAMES = 8

@@ -55,7 +55,7 @@ class NaoRayPool(NaoRolloutPool):
                  retries: int = 3) -> None:
         import ray
 
-        from ...experiment.ray_pool import connect
+        from ...cluster import connect
 
         connect(cluster)
         cpus = int(ray.cluster_resources().get("CPU", 1))
