@@ -16,7 +16,6 @@ the driver updates; ``RayCollector`` moves batches of steps to the driver at eve
 from __future__ import annotations
 
 import os
-import time
 import warnings
 from collections.abc import Callable, Hashable, Mapping
 from typing import Any
@@ -120,4 +119,3 @@ def _drain(queue, empty) -> list[tuple]:
             out.append(queue.get_nowait())
         except empty:
             return out
-        time.sleep(0)
