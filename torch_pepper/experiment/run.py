@@ -206,7 +206,7 @@ def run_task(
         if not resume:  # a new run in an old run's folder must not continue that run's parts
             for algo in pending:
                 remove_parts(out, algo)
-        if cluster is not None:
+        if cluster is not None and pending:
             run_in_workers(run, pending, make_task, RayPool(cluster, threads=torch.get_num_threads()),
                            progress=progress)
         elif workers > 1 and len(pending) > 1:
