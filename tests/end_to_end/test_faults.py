@@ -26,6 +26,7 @@ from tests.helpers import (
 from torch_pepper.envs.nao import (
     NaoRolloutPool,
 )
+from torch_pepper.envs.player_pool import PlayerPool
 from torch_pepper.experiment import IterationHook, RunConfig, run_task, storage
 from torch_pepper.tasks import TASKS
 from torch_pepper.tasks import arm as arm_task
@@ -205,7 +206,7 @@ def test_dead_worker_is_retried_then_reported(tmp_path, monkeypatch, capfd):
     cfg = RunConfig(algos=["pepper"], trials=1, iterations=2, rollouts=4, elites=2,
                     latent_dim=DEFAULTS["latent_dim"], init_variance=DEFAULTS["init_variance"],
                     variance_floor=DEFAULTS["variance_floor"])
-    original, original_send = NaoRolloutPool.episode, NaoRolloutPool._send
+    original, original_send = NaoRolloutPool.episode, PlayerPool._send
     calls, killed = [], []
 
     def kill(pool, i):
@@ -215,7 +216,7 @@ def test_dead_worker_is_retried_then_reported(tmp_path, monkeypatch, capfd):
 
     def send(self, i, msg, doing):
         original_send(self, i, msg, doing)
-        if len(calls) == 2 and msg[0] == "episodes" and i == 1:
+        if len(calls) == 2 and msg[0] == "play" and i == 1:
             kill(self, 1)  # just sent its two episodes: it dies while simulating them
 
     def dying(self, theta):
@@ -229,14 +230,14 @@ def test_dead_worker_is_retried_then_reported(tmp_path, monkeypatch, capfd):
         return original(self, theta)
 
     monkeypatch.setattr(NaoRolloutPool, "episode", dying)
-    monkeypatch.setattr(NaoRolloutPool, "_send", send)
+    monkeypatch.setattr(PlayerPool, "_send", send)
     with pytest.raises(RuntimeError, match=r"NaoRolloutPool worker 1 \(pid \d+, exit code -9\) died while idle "
                                            r"between calls \(found dead before standing by") as err:
         nao_task.run(cfg, tmp_path, progress=False, workers=2)
     assert len(calls) == 5 and f"pid {killed[-1]}," in str(err.value)
     warnings = [line for line in capfd.readouterr().err.splitlines() if line.startswith("warning: ")]
     assert len(warnings) == 2, warnings  # calls 2 and 4 were retried, call 5 was the last try
-    assert (f"NaoRolloutPool worker 1 (pid {killed[0]}, exit code -9) died while simulating episodes 2-3 of 4"
+    assert (f"NaoRolloutPool worker 1 (pid {killed[0]}, exit code -9) died while simulating episodes 1, 3 of 4"
             in warnings[0]) and "fresh workers (1 retry left)" in warnings[0]
     assert f"worker 1 (pid {killed[1]}, exit code -9) died while idle" in warnings[1]
     res = json.loads((tmp_path / "results.json").read_text())

@@ -152,6 +152,17 @@ def test_episode_keys_padding_and_determinism():
     assert a["next", "done"][2, first:, 0].all() and not a["next", "done"][2, :first, 0].any()
     assert (a["next", "reward"][2, first + 1:] == 0).all()
     assert a["next", "reward"][2, first].item() < 1e-3  # the fall penalty
+    # episode() simulates each robot start to finish; torchrl's step loop interleaves the
+    # robots step by step (saveState/restoreState between them): the same episodes, to ~1e-7
+    td, steps = env.reset(), []
+    for t in range(NUM_STEPS):
+        td = env.step(td.exclude("next").set("action", a["action"][:, t]))
+        steps.append(td.clone())
+        td = td.get("next").exclude("reward")
+    looped = torch.stack(steps, dim=-1)
+    assert set(looped.keys(True, True)) == set(a.exclude("exploration").keys(True, True))
+    for key in looped.keys(True, True):
+        torch.testing.assert_close(looped[key], a[key], atol=1e-6, rtol=1e-4, msg=str(key))
     # same actions -> same return, bit for bit, also in a fresh env and in another batch layout
     b = env.episode(theta)
     assert torch.equal(_ret(a), _ret(b))
@@ -222,7 +233,7 @@ def test_worker_pool_bit_identical_settings_travel_and_dead_worker_named(env1, c
         os.kill(pids[1], signal.SIGKILL)
         pool.worker_processes[1].join(5)
         with pytest.raises(RuntimeError, match=rf"NaoRolloutPool worker 1 \(pid {pids[1]}, exit code -9\) died while "
-                                               r"idle between calls \(found dead before simulating episode 2 of 3\)"):
+                                               r"idle between calls \(found dead before simulating episode 1 of 3\)"):
             pool.episode(theta)
         assert pool.worker_pids == []  # stopped; the next call starts fresh workers
     captured = capfd.readouterr()

@@ -81,21 +81,25 @@ class NaoOneLegEnv(EnvBase):
     def _n(self) -> int:
         return int(math.prod(self.batch_size))
 
-    def _obs_td(self, rewards: list[float] | None = None) -> TensorDict:
-        B, elements = self.batch_size, self._elements
-        steps = torch.tensor([el.t for el in elements], dtype=torch.int64).reshape(*B, 1)
+    def _obs_td(self, snapshots: list[tuple[int, bool, dict]], rewards: list[float] | None = None) -> TensorDict:
+        """The observation TensorDict ``[*B]`` of one ``(step, done, obs)`` snapshot per robot."""
+        B = self.batch_size
+        steps = torch.tensor([t for t, _, _ in snapshots], dtype=torch.int64).reshape(*B, 1)
         out = {"step": steps, "features": self.features(steps.squeeze(-1)).to(torch.float32)}
         for key in _OBS_FLOAT:
-            out[key] = torch.tensor([el.obs[key] for el in elements], dtype=torch.float32).reshape(*B, 1)
+            out[key] = torch.tensor([obs[key] for _, _, obs in snapshots], dtype=torch.float32).reshape(*B, 1)
         for key in _OBS_BOOL:
-            out[key] = torch.tensor([el.obs[key] for el in elements], dtype=torch.bool).reshape(*B, 1)
-        done = torch.tensor([el.done for el in elements], dtype=torch.bool).reshape(*B, 1)
+            out[key] = torch.tensor([obs[key] for _, _, obs in snapshots], dtype=torch.bool).reshape(*B, 1)
+        done = torch.tensor([d for _, d, _ in snapshots], dtype=torch.bool).reshape(*B, 1)
         out["done"] = done
         out["terminated"] = done.clone()
         out["truncated"] = torch.zeros_like(done)
         if rewards is not None:
             out["reward"] = torch.tensor(rewards, dtype=torch.float32).reshape(*B, 1)
         return TensorDict(out, batch_size=B, device=self.device)
+
+    def _snapshots(self) -> list[tuple[int, bool, dict]]:
+        return [(el.t, el.done, el.obs) for el in self._elements]
 
     # ----------------------------------------------------------------- EnvBase
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -112,12 +116,12 @@ class NaoOneLegEnv(EnvBase):
                 if mask is None or mask[i]:
                     self.sim.release(self._elements[i])
                     self._elements[i] = self.sim.new_element()
-        return self._obs_td()
+        return self._obs_td(self._snapshots())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = tensordict.get("action").detach().to("cpu", torch.float64).reshape(self._n, -1).numpy()
         rewards = [self.sim.advance(el, actions[i])["reward"] for i, el in enumerate(self._elements)]
-        return self._obs_td(rewards)
+        return self._obs_td(self._snapshots(), rewards)
 
     # ----------------------------------------------------------------- episodes
     def episode(self, theta: torch.Tensor) -> TensorDict:
@@ -141,16 +145,24 @@ class NaoOneLegEnv(EnvBase):
     def episode_from_actions(self, actions: torch.Tensor) -> TensorDict:
         """Like :meth:`episode` from per-step offsets ``(*batch, T, 26)``, without the theta key.
 
-        The one step loop of the NAO task (the worker pool runs it in each worker).
+        Each robot's episode is simulated start to finish (:meth:`NaoSim.run_episode`), one
+        after another, and the steps are laid out as ``T`` calls of :meth:`step` would give
+        them (the same keys and values as a step-by-step rollout, to ~1e-7 m). The worker
+        pools run this in each worker.
         """
-        td = self.reset()
+        actions = torch.as_tensor(actions, dtype=torch.float32)
+        if tuple(actions.shape[:-2]) != tuple(self.batch_size):
+            raise ValueError(f"actions have batch shape {tuple(actions.shape[:-2])}, the env "
+                             f"{tuple(self.batch_size)}: give one (T, 26) sequence per robot of the env")
+        flat = actions.reshape(self._n, NUM_STEPS, -1).to(torch.float64).numpy()
+        runs = [self.sim.run_episode(a) for a in flat]  # (n) lists of T + 1 snapshots
         steps = []
         for t in range(NUM_STEPS):
-            td = td.exclude("next")
-            td.set("action", actions[..., t, :].to(torch.float32))
-            td = self.step(td)
-            steps.append(td.clone())
-            td = td.get("next").exclude("reward")
+            td = self._obs_td([run[t] for run in runs])
+            td.set("action", actions[..., t, :])
+            after = [run[t + 1] for run in runs]
+            td.set("next", self._obs_td(after, [obs["reward"] for _, _, obs in after]))
+            steps.append(td)
         out = torch.stack(steps, dim=-1)
         out.names = [None] * (out.batch_dims - 1) + ["time"]
         return out

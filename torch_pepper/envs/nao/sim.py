@@ -3,7 +3,7 @@
 pybullet is imported by :func:`~torch_pepper.envs.nao.loader.import_pybullet` when the first
 :class:`NaoSim` is built (not when this module is imported), without its banner.
 
-pybullet runs with 1/240 s time steps, 50 solver iterations,
+pybullet runs with 1/240 s time steps, 25 solver iterations,
 ``deterministicOverlappingPairs=1``, lateral friction 1.0 on feet and ground, no
 self-collision, ``URDF_USE_INERTIA_FROM_FILE``, and ``POSITION_CONTROL`` with force = URDF
 effort, position gain 0.3, velocity gain 1.0 (:class:`NaoSimSettings`). The robot starts in
@@ -131,6 +131,8 @@ class NaoSim:
                            velocityGains=[s.velocity_gain] * n, physicsClientId=cid)
         inert = p.getDynamicsInfo(self.robot, -1, **k)
         self._base_inertial = (inert[3], inert[4])  # link-frame pose of the base inertial frame
+        # the torso link's z axis in the base inertial frame: up = R(base orn) @ this
+        self._link_z = np.array(p.getMatrixFromQuaternion(inert[4])).reshape(3, 3)[2]
         self._settle()
 
     def _k(self) -> dict:
@@ -201,17 +203,17 @@ class NaoSim:
         pos, orn = p.getBasePositionAndOrientation(self.robot, **k)
         lin, ang = p.getBaseVelocity(self.robot, **k)
         qd = [s[1] for s in p.getJointStates(self.robot, self.joint_ids, **k)]
-        vals = np.array([*pos, *orn, *lin, *ang, *qd], dtype=np.float64)
+        # plain Python on these few numbers: numpy's per-call overhead was most of this test's cost
+        vals = (*pos, *orn, *lin, *ang, *qd)
         if (
-            not np.all(np.isfinite(vals))
-            or np.abs(qd).max() > 50.0
-            or np.linalg.norm(lin) > 10.0
+            not all(map(math.isfinite, vals))
+            or max(map(abs, qd)) > 50.0
+            or math.hypot(*lin) > 10.0
             or abs(pos[2]) > 3.0
         ):
             return True, True
-        up = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
-        up = up @ np.array(p.getMatrixFromQuaternion(self._base_inertial[1])).reshape(3, 3).T
-        cosang = float(np.clip(up[:, 2] @ self.stand_up, -1.0, 1.0))
+        up = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3) @ self._link_z
+        cosang = float(np.clip(up @ self.stand_up, -1.0, 1.0))
         if math.acos(cosang) > self.settings.fall_tilt or self.head_height() < self.settings.fall_head_height:
             return True, False
         for c in p.getContactPoints(self.robot, self.plane, **k):
@@ -276,12 +278,16 @@ class NaoSim:
             p.removeState(el.state_id, **self._k())
             el.state_id = None
 
-    def advance(self, el: _Element, offsets: np.ndarray) -> dict:
+    def advance(self, el: _Element, offsets: np.ndarray, *, keep: bool = True) -> dict:
         """Simulate movement step ``el.t`` of one batch element towards ``posture + offsets`` (26,).
 
         Returns the step's observation dict (reward, heights, flags, held_seconds); an
         element that is already done gets its last observation back with reward 0, and an
         all-NaN ``offsets`` (an idle slot) simulates nothing and is done at once.
+
+        ``keep=False``: the element's next step follows at once in this client (one whole
+        episode after another, :meth:`run_episode`), so no state is saved for it between
+        steps (``saveState`` costs ~4 ms, a tenth of a movement step's physics).
         """
         if el.done:
             return dict(el.obs, reward=0.0)
@@ -290,7 +296,10 @@ class NaoSim:
             el.done = True
             return dict(el.obs, reward=0.0)
         s, k = self.settings, self._k()
-        p.restoreState(el.state_id if el.state_id is not None else self.stand_state, **k)
+        if el.state_id is not None:
+            p.restoreState(el.state_id, **k)
+        elif el.t == 1:
+            p.restoreState(self.stand_state, **k)
         q1 = self.targets_from_offsets(offsets)
         last = el.t == NUM_STEPS
         steps, fallen, blowup = self._move(el.targets, q1)
@@ -309,10 +318,25 @@ class NaoSim:
             reward = 0.0
         self.release(el)
         el.targets, el.t, el.done = q1, el.t + 1, fallen or last
-        if not el.done:
+        if keep and not el.done:
             el.state_id = p.saveState(**k)
         el.obs = _obs(reward, foot, head, fallen, blowup, held)
         return dict(el.obs)
+
+    def run_episode(self, actions: np.ndarray) -> list[tuple[int, bool, dict]]:
+        """One whole episode of the offsets ``actions`` ``(T, 26)``, simulated start to finish.
+
+        Returns ``T + 1`` snapshots ``(step, done, observation)`` of the element: before
+        step 1 and after each step (the observation after a step carries its reward). The
+        same episode as ``T`` calls of :meth:`advance` interleaved with other elements, to
+        ~1e-7 m (pybullet keeps some solver state across ``restoreState``).
+        """
+        el = self.new_element()
+        out = [(el.t, el.done, dict(el.obs))]
+        for a in actions:
+            obs = self.advance(el, a, keep=False)
+            out.append((el.t, el.done, obs))
+        return out
 
     # -------------------------------------------------------------- rendering
     def render(self, width: int = 320, height: int = 240, *, yaw: float = 35.0, pitch: float = -12.0,
@@ -331,9 +355,8 @@ class NaoSim:
         """Image of the pose at the end of the episode of ``actions`` ``(T, 26)`` (or at its fall)."""
         el = self.new_element()
         for a in actions:
-            self.advance(el, a)  # an element that fell is done: the later steps do nothing
+            self.advance(el, a, keep=False)  # an element that fell is done: the later steps do nothing
         img = self.render(width, height)
-        self.release(el)
         p.restoreState(self.stand_state, **self._k())
         return img
 

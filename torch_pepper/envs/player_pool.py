@@ -1,0 +1,307 @@
+"""Players spread over workers: :class:`PlayerPool` (processes the pool owns) and
+:class:`RayPlayerPool` (actors of a Ray cluster), with one call API.
+
+A *player* is what a worker keeps between calls: ``build(m)`` (a picklable callable, run in
+the worker) returns one for ``m`` rows, e.g. a simulator of ``m`` robots, and
+``player(payload)`` plays one call's share (its ``close()``, if it has one, runs when the
+worker rebuilds or stops). ``pool.play(payloads, m, doing)`` hands ``payloads[i]`` to worker
+``i``'s player of size ``m`` and returns their results in order: one message each way per
+worker and call, so a whole episode (or a whole pass of episodes) is one call, not one
+exchange per step. ``doing[i]`` says what worker ``i`` was doing, for the error or warning
+that names a worker that died.
+
+Why not torchrl's ``ParallelEnv`` or its Ray collector: those exchange a TensorDict with every
+worker at every step (or stream a policy's steps to the driver), where these tasks' workers
+need only the parameters of whole episodes; and ``ParallelEnv`` gives no public access to
+its processes, whose pids and exit codes the error messages name.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import pickle
+import traceback
+import warnings
+from collections.abc import Callable
+from multiprocessing.connection import wait
+from typing import Any
+
+__all__ = ["PlayerPool", "RayPlayerPool"]
+
+
+# Messages travel as plain pickles (tensors copied by value). A bare ``Connection.send`` of a
+# tensor goes through torch's multiprocessing reductions, which share its storage by passing
+# a file descriptor through a resource-sharer handshake; a worker killed during that
+# handshake left both sides waiting for each other for good.
+def _put(conn, obj) -> None:
+    conn.send_bytes(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _get(conn):
+    return pickle.loads(conn.recv_bytes())
+
+
+def _close(player) -> None:
+    close = getattr(player, "close", None)
+    if callable(close):
+        with contextlib.suppress(Exception):
+            close()
+
+
+def _worker_main(conn, build: Callable[[int], Any]) -> None:
+    """A worker process: ``("build", m)`` -> a fresh player ``build(m)``; ``("play", payload)``
+    -> ``player(payload)``; ``("close",)`` -> exit."""
+    import torch
+
+    torch.set_num_threads(1)
+    player = None
+    try:
+        while True:
+            msg = _get(conn)
+            if msg[0] == "close":
+                break
+            try:
+                if msg[0] == "build":
+                    _close(player)
+                    player = None
+                    player = build(msg[1])
+                    _put(conn, ("ok", None))
+                else:
+                    _put(conn, ("ok", player(msg[1])))
+            except Exception:  # noqa: BLE001 - reported to the parent, which names this worker
+                _put(conn, ("error", traceback.format_exc(limit=-3)))
+    except (EOFError, OSError, KeyboardInterrupt):  # the parent is gone
+        pass
+    finally:
+        _close(player)
+
+
+class PlayerPool:
+    """``workers`` processes (spawned), each keeping one player ``build(m)``.
+
+    The workers start at the first :meth:`play` (or :meth:`start`); when ``m`` changes,
+    every worker builds a fresh player. A worker that dies (killed, crashed) or raises
+    makes :meth:`play` raise a ``RuntimeError`` that names it and what it was doing
+    (``"<label> worker 1 (pid 1234, exit code -9) died while <doing[1]>; ..."``, counted
+    from 0); the pool then stops all its workers, and the next call starts fresh ones, so
+    a caller may catch the error and retry, or stop and save.
+
+    Args:
+        workers: number of worker processes.
+        build: picklable ``build(m) -> player``, called in each worker.
+        label: the pool's name in messages.
+        mp_start_method: multiprocessing start method ("spawn" default: safe with torch
+            threads and simulators that keep global state).
+    """
+
+    def __init__(self, workers: int, build: Callable[[int], Any], *, label: str = "PlayerPool",
+                 mp_start_method: str = "spawn") -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers, self.build, self.label = int(workers), build, label
+        self.mp_start_method = mp_start_method
+        self._procs: list = []
+        self._conns: list = []
+        self.size: int | None = None
+        """``m``: the size of the workers' players (None before they start)."""
+
+    @property
+    def worker_processes(self) -> list:
+        """The worker ``multiprocessing.Process`` objects (empty before :meth:`start`)."""
+        return list(self._procs)
+
+    @property
+    def worker_pids(self) -> list[int]:
+        return [w.pid for w in self._procs]
+
+    def _describe(self, i: int) -> str:
+        w = self._procs[i]
+        with contextlib.suppress(ValueError, AssertionError):  # a closed process object
+            w.join(timeout=1.0 if not w.is_alive() else 0)
+        code = "" if w.exitcode is None else f", exit code {w.exitcode}"
+        return f"{self.label} worker {i} (pid {w.pid}{code})"
+
+    def _failure(self, i: int, doing: str, error: str | None = None) -> RuntimeError:
+        """Stop every worker; the error that names worker ``i`` and what it was ``doing``."""
+        who = self._describe(i)
+        self._abandon()
+        if error is None:
+            return RuntimeError(f"{who} died while {doing}; the pool restarts its workers on the next call")
+        return RuntimeError(f"{who} failed while {doing}; the pool restarts its workers on the next "
+                            f"call. The worker's error:\n{error}")
+
+    def _send(self, i: int, msg: tuple, doing: str) -> None:
+        if not self._procs[i].is_alive():
+            raise self._failure(i, f"idle between calls (found dead before {doing})")
+        try:
+            _put(self._conns[i], msg)
+        except (BrokenPipeError, EOFError, OSError):
+            raise self._failure(i, doing) from None
+
+    def _receive(self, i: int, doing: str):
+        conn, proc = self._conns[i], self._procs[i]
+        wait([conn, proc.sentinel])
+        try:
+            if not conn.poll():  # the sentinel fired first: the process has ended
+                raise EOFError
+            status, payload = _get(conn)
+        except (EOFError, OSError):
+            raise self._failure(i, doing) from None
+        if status == "error":
+            raise self._failure(i, doing, payload)
+        return payload
+
+    def start(self, m: int) -> None:
+        """Workers running, each with a player of size ``m``."""
+        if not self._procs:
+            ctx = mp.get_context(self.mp_start_method)
+            for i in range(self.workers):
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_worker_main, args=(child, self.build), daemon=True,
+                                   name=f"{self.label}-{i}")
+                proc.start()
+                child.close()
+                self._procs.append(proc)
+                self._conns.append(parent)
+        if self.size != m:
+            doing = f"building its player of size {m}"
+            for i in range(self.workers):
+                self._send(i, ("build", m), doing)
+            for i in range(self.workers):
+                self._receive(i, doing)
+            self.size = m
+
+    def play(self, payloads: list, m: int, doing: list[str]) -> list:
+        """``[player_i(payloads[i]) for each worker i]``, the players of size ``m``, in parallel."""
+        self.start(m)
+        for i in range(self.workers):
+            self._send(i, ("play", payloads[i]), doing[i])
+        return [self._receive(i, doing[i]) for i in range(self.workers)]
+
+    def _abandon(self) -> None:
+        procs, conns = self._procs, self._conns
+        self._procs, self._conns, self.size = [], [], None
+        for w in procs:
+            with contextlib.suppress(ValueError, AssertionError, OSError):
+                if w.is_alive():
+                    w.kill()
+                w.join(timeout=5)
+        for c in conns:
+            c.close()
+
+    def close(self) -> None:
+        """Stop the workers (they exit on their own; any still running after 5 s are killed)."""
+        for conn in self._conns:
+            with contextlib.suppress(Exception):
+                _put(conn, ("close",))
+        for w in self._procs:
+            with contextlib.suppress(Exception):
+                w.join(timeout=5)
+        self._abandon()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        with contextlib.suppress(Exception):
+            self.close()
+
+
+class _Actor:
+    """A Ray actor keeping one player, rebuilt when the size of the calls changes."""
+
+    def __init__(self, build: Callable[[int], Any]) -> None:
+        import torch
+
+        torch.set_num_threads(1)
+        self.build, self.player, self.size = build, None, None
+
+    def play(self, m: int, payload):
+        if self.size != m:
+            _close(self.player)
+            self.player = None
+            self.player, self.size = self.build(m), m
+        return self.player(payload)
+
+
+class RayPlayerPool:
+    """:class:`PlayerPool`'s calls on ``workers`` Ray actors of ``cluster`` (``"ray"``,
+    ``"auto"``, ``"ray://HOST:PORT"``; default ``workers``: the cluster's CPUs), one CPU each.
+
+    An actor that dies (its process or its node) is replaced by a fresh one, which plays the
+    dead one's payload of that call again, with one warning naming it (``"<label> actor 0
+    died while <doing[0]>; a fresh actor runs them again"``); the other actors' results are
+    kept. More than ``retries`` deaths in one call raise a ``RuntimeError``.
+    """
+
+    def __init__(self, cluster: str, workers: int | None, build: Callable[[int], Any], *,
+                 label: str = "RayPlayerPool", retries: int = 3) -> None:
+        import ray
+
+        from ..cluster import connect
+
+        connect(cluster)
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        self.workers = cpus if workers is None else int(workers)
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        self.build, self.label, self.retries = build, label, retries
+        self._actors: list = []
+        self.size: int | None = None
+
+    def _actor(self):
+        import ray
+
+        return ray.remote(num_cpus=1, max_restarts=0)(_Actor).remote(self.build)
+
+    def start(self, m: int) -> None:
+        """Actors running, for calls of size ``m`` (they build their players at the first call of it)."""
+        if not self._actors:
+            self._actors = [self._actor() for _ in range(self.workers)]
+        self.size = m
+
+    def play(self, payloads: list, m: int, doing: list[str]) -> list:
+        import ray
+
+        self.start(m)
+        calls = {i: self._actors[i].play.remote(m, payloads[i]) for i in range(self.workers)}
+        results: dict[int, Any] = {}
+        lost = 0
+        while calls:
+            i, ref = next(iter(calls.items()))
+            try:
+                results[i] = ray.get(ref)
+                del calls[i]
+            except ray.exceptions.RayActorError as exc:
+                lost += 1
+                if lost > self.retries:
+                    raise RuntimeError(f"{self.label} actor {i} died {lost} times in one call, last while "
+                                       f"{doing[i]}") from exc
+                warnings.warn(f"{self.label} actor {i} died while {doing[i]}; a fresh actor runs them again",
+                              RuntimeWarning, stacklevel=3)
+                self._actors[i] = self._actor()
+                calls[i] = self._actors[i].play.remote(m, payloads[i])
+        return [results[i] for i in range(self.workers)]
+
+    def kill_actor(self, i: int) -> None:
+        """End actor ``i`` at once, as a lost node would (for tests and drills)."""
+        import ray
+
+        ray.kill(self._actors[i], no_restart=True)
+
+    def close(self) -> None:
+        import ray
+
+        for actor in self._actors:
+            ray.kill(actor)
+        self._actors, self.size = [], None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
