@@ -1,11 +1,16 @@
-"""Time one NAO iteration (20 rollouts) on Ray actors against the local pool's processes:
-1 and 2 Ray actors (``NaoRayPool``) and 1 and 2 local workers (``NaoRolloutPool``), on one
-local Ray cluster of two nodes with one CPU each (``ray.cluster_utils.Cluster``), all in
-one run.
+"""Time one iteration's rollouts on Ray actors against the local pool's processes, on NAO and
+on HalfCheetah: 1 and 2 Ray actors against 1 and 2 local workers, on one local Ray cluster of
+two nodes with one CPU each (``ray.cluster_utils.Cluster``), all in one run.
 
-    python benchmarks/cluster.py [--rollouts 20] [--repeats 5] [--init-variance 0.01]
+    python benchmarks/cluster.py [--tasks nao,halfcheetah] [--rollouts 20] [--repeats 5]
 
-Each "iteration" is one ``episode`` call on ``rollouts`` parameter draws ``theta ~ N(0, s0)``.
+- ``nao``: one ``episode`` call of ``NaoRolloutPool`` (local) and ``NaoRayPool`` (Ray) on
+  ``rollouts`` draws ``theta ~ N(0, 0.01)``, ``(26, 2)`` each.
+- ``halfcheetah``: one rollout call of ``train``'s episodes (``EnvEpisodes`` with a
+  ``PlayerPool`` or a ``RayPlayerPool`` of players of ``HalfCheetah-v5`` with observation
+  features): ``rollouts`` episodes of 1000 steps, ``Theta ~ N(0, 0.01)``, ``(6, 18)`` each;
+  worker ``k`` of ``W`` plays its block of ``rollouts / W`` rows. Needs the ``[gym]`` extra.
+
 Start-up (processes, actors, simulators) is excluded: every configuration plays one call
 first. Every time is the best of ``--repeats`` calls on the same draws for every
 configuration; the results are checked bit-identical between the local pool and Ray with
@@ -17,63 +22,116 @@ with 2 workers.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
+import sys
 import time
+from pathlib import Path
 
-import torch
+# run as a script, this file's folder is sys.path[0], and the gym benchmark beside it would be
+# the "gym" module that torchrl's Gym wrapper imports (to tell gym from gymnasium)
+sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+import torch  # noqa: E402
 
 
-def timed(pool, draws: list[torch.Tensor]) -> tuple[float, float, list]:
-    """(best, median seconds, results) of ``pool.episode`` over ``draws`` (after one warm call)."""
-    pool.episode(draws[0])
+def timed(call, draws: list[torch.Tensor]) -> tuple[float, float, list]:
+    """(best, median seconds, results) of ``call`` over ``draws`` (after one warm call)."""
+    call(draws[0])
     seconds, results = [], []
     for theta in draws:
         t0 = time.perf_counter()
-        results.append(pool.episode(theta))
+        results.append(call(theta))
         seconds.append(time.perf_counter() - t0)
     return min(seconds), statistics.median(seconds), results
 
 
+def nao(rollouts: int, repeats: int):
+    """The draws and ``make(kind, workers) -> (call, close)`` of the NAO episodes."""
+    from torch_pepper.envs.nao import NaoRolloutPool
+    from torch_pepper.envs.nao.ray_pool import NaoRayPool
+
+    g = torch.Generator().manual_seed(0)
+    draws = [0.1 * torch.randn(rollouts, 26, 2, generator=g) for _ in range(repeats)]
+
+    def make(kind: str, workers: int):
+        pool = NaoRolloutPool(workers) if kind == "local" else NaoRayPool("auto", workers)
+        return pool.episode, pool.close
+
+    return draws, make
+
+
+def halfcheetah(rollouts: int, repeats: int):
+    """The draws and ``make(kind, workers) -> (call, close)`` of HalfCheetah's rollouts as ``train`` plays them."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from torchrl.envs import TransformedEnv
+
+    from torch_pepper.envs import GymFactory
+    from torch_pepper.envs.feature_transforms import feature_transform
+    from torch_pepper.envs.player_pool import PlayerPool, RayPlayerPool
+    from torch_pepper.envs.rollouts import EnvEpisodes, FeaturedEnvPlayers
+
+    T, transform = 1000, dict(max_steps=None, num_features=None, observation_keys=None)
+    players = FeaturedEnvPlayers(GymFactory("HalfCheetah-v5"), "observation", transform, T)
+    g = torch.Generator().manual_seed(0)
+    draws = [0.1 * torch.randn(1, rollouts, 6, 18, generator=g, dtype=torch.float64) for _ in range(repeats)]
+
+    def make(kind: str, workers: int):
+        pool = PlayerPool(workers, players) if kind == "local" else RayPlayerPool("auto", workers, players)
+        evaluation = TransformedEnv(GymFactory("HalfCheetah-v5")(num_envs=1), feature_transform("observation", **transform))
+        episodes = EnvEpisodes(None, evaluation, max_steps=T, groups=1, seed=0, pool=pool)
+
+        def call(theta):
+            episodes.restart()  # every call from the same statistics and seeds
+            return episodes.episode(theta)
+
+        def close():
+            pool.close()
+            evaluation.close()
+
+        return call, close
+
+    return draws, make
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", default="nao,halfcheetah")
     parser.add_argument("--rollouts", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--init-variance", type=float, default=0.01)
     args = parser.parse_args()
     torch.set_num_threads(1)
 
     import ray
     from ray.cluster_utils import Cluster
 
-    from torch_pepper.envs.nao import NaoRolloutPool
-    from torch_pepper.envs.nao.ray_pool import NaoRayPool
-
-    g = torch.Generator().manual_seed(0)
-    draws = [args.init_variance ** 0.5 * torch.randn(args.rollouts, 26, 2, generator=g) for _ in range(args.repeats)]
     nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
     nodes.add_node(num_cpus=1)
     ray.init(address=nodes.address, include_dashboard=False, log_to_driver=False)
-    times, results = {}, {}
+    print(f"{args.rollouts} rollouts per iteration, {os.cpu_count()} CPU cores, best of {args.repeats}")
     try:
-        for workers in (1, 2):
-            for name, make in (("local", lambda w: NaoRolloutPool(w)), ("ray", lambda w: NaoRayPool("auto", w))):
-                pool = make(workers)
-                try:
-                    best, median, out = timed(pool, draws)
-                finally:
-                    pool.close()
-                times[name, workers], results[name, workers] = best, out
-                print(f"{name:5s} {workers} worker{'s' * (workers > 1)}: best {best:.2f} s, median {median:.2f} s "
-                      f"per iteration of {args.rollouts} rollouts")
-            same = all(torch.equal(a["next", "reward"], b["next", "reward"])
-                       for a, b in zip(results["local", workers], results["ray", workers]))
-            print(f"  local and Ray with {workers}: {'bit-identical' if same else 'DIFFERENT'} rewards")
+        for task in args.tasks.split(","):
+            draws, make = {"nao": nao, "halfcheetah": halfcheetah}[task](args.rollouts, args.repeats)
+            times, results = {}, {}
+            for workers in (1, 2):
+                for kind in ("local", "ray"):
+                    call, close = make(kind, workers)
+                    try:
+                        best, median, out = timed(call, draws)
+                    finally:
+                        close()
+                    times[kind, workers], results[kind, workers] = best, out
+                    print(f"{task} {kind:5s} {workers} worker{'s' * (workers > 1)}: best {best:.2f} s, median "
+                          f"{median:.2f} s per iteration")
+                same = all(torch.equal(a["next", "reward"], b["next", "reward"])
+                           for a, b in zip(results["local", workers], results["ray", workers]))
+                print(f"  local and Ray with {workers}: {'bit-identical' if same else 'DIFFERENT'} rewards")
+            print(f"{task}: Ray 2 actors vs 1: {times['ray', 1] / times['ray', 2]:.2f}x faster (goal >= 1.7x); "
+                  f"Ray 2 actors vs the local pool of 2: {times['ray', 2] / times['local', 2]:.2f}x its time "
+                  f"(goal <= 1.15x); local 2 workers vs 1: {times['local', 1] / times['local', 2]:.2f}x faster")
     finally:
         ray.shutdown()
         nodes.shutdown()
-    print(f"Ray 2 actors vs 1: {times['ray', 1] / times['ray', 2]:.2f}x faster (goal >= 1.7x)")
-    print(f"Ray 2 actors vs the local pool of 2: {times['ray', 2] / times['local', 2]:.2f}x its time (goal <= 1.15x)")
-    print(f"local 2 workers vs 1: {times['local', 1] / times['local', 2]:.2f}x faster")
 
 
 if __name__ == "__main__":

@@ -74,7 +74,7 @@ def test_defaults_build_the_documented_run_config(name, tmp_path, monkeypatch):
     }[name]
     assert seen["cfg"] == expected
     assert seen["options"] == {"arm": {"workers": 2, "cluster": None}, "nao": {"workers": 2, "cluster": None},
-                               "bukin": {"cluster": None}, "gym": {}}[name]
+                               "bukin": {"cluster": None}, "gym": {"workers": 1, "cluster": None}}[name]
 
 
 HEAVY = ("torch", "pybullet", "matplotlib", "torchrl", "tensordict")

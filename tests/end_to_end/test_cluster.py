@@ -1,7 +1,7 @@
 """Runs on a Ray cluster of two nodes: ``run_task(cluster=...)`` gives the results of the local
 pool for the same split, a killed worker's unit runs again with nothing lost, and a run
-started locally resumes on the cluster; NAO's episodes on Ray actors (``NaoRayPool``) are
-the local pool's, also after an actor died."""
+started locally resumes on the cluster; NAO's episodes on Ray actors (``NaoRayPool``) and
+``train``'s rollouts on them are the local ones, also after an actor died."""
 
 import json
 import os
@@ -15,6 +15,9 @@ ray = pytest.importorskip("ray", reason="the [ray] extra is not installed")
 
 from ray.cluster_utils import Cluster  # noqa: E402
 
+from tests.helpers import strip_seconds  # noqa: E402
+from torch_pepper import train  # noqa: E402
+from torch_pepper.envs import GymFactory  # noqa: E402
 from torch_pepper.envs.nao import NaoRolloutPool  # noqa: E402
 from torch_pepper.envs.nao.ray_pool import NaoRayPool  # noqa: E402
 from torch_pepper.experiment import RunConfig, run_task  # noqa: E402
@@ -131,3 +134,43 @@ def test_ray_actors_play_the_local_pools_episodes_and_replace_a_dead_one(ray_clu
         assert set(got.keys(True, True)) == set(want.keys(True, True))
         for key in want.keys(True, True):
             assert torch.equal(got[key], want[key]), key
+
+
+class DyingGym(GymFactory):
+    """``GymFactory(env_id)`` whose copies of ``num_envs`` rows end their process at their
+    ``at``-th reset, once (a file marks it), as a lost node does."""
+
+    def __init__(self, env_id, num_envs, at, marker):
+        super().__init__(env_id)
+        self.rows, self.at, self.marker = num_envs, at, str(marker)
+
+    def __call__(self, num_envs: int = 1):
+        from torchrl.envs import Transform, TransformedEnv
+
+        env = super().__call__(num_envs)
+        if num_envs != self.rows:
+            return env
+        marker, at = Path(self.marker), self.at
+
+        class Die(Transform):
+            resets = 0
+
+            def _reset(self, tensordict, tensordict_reset):
+                Die.resets += 1
+                if Die.resets == at and not marker.exists():
+                    marker.touch()
+                    os._exit(1)
+                return tensordict_reset
+
+        return TransformedEnv(env, Die())
+
+
+def test_trains_rollouts_on_ray_actors_are_the_local_ones_also_after_an_actor_died(tmp_path, ray_cluster):
+    pytest.importorskip("gymnasium")
+    kw = dict(algorithm="pepper-adaptive", iterations=3, rollouts=4, trials=2, progress=False)
+    local = strip_seconds(train(GymFactory("Pendulum-v1"), **kw))
+    assert strip_seconds(train(GymFactory("Pendulum-v1"), cluster=ray_cluster, **kw)) == local  # 2 actors
+    dying = DyingGym("Pendulum-v1", 4, 2, tmp_path / "died")  # an actor's 4 rows, its second pass
+    with pytest.warns(RuntimeWarning, match=r"train actor \d died while playing rollouts [04]-[37] of 8; a fresh"):
+        remote = train(dying, cluster=ray_cluster, **kw)
+    assert (tmp_path / "died").exists() and strip_seconds(remote) == local

@@ -198,3 +198,30 @@ def test_the_evaluation_is_the_mean_over_its_episodes(tmp_path):
     mean = sum(e.total for e in played) / 3
     assert res["algorithms"]["pepper"]["final"]["return"][0] == pytest.approx(mean, rel=1e-12)
     assert res["config"]["eval_episodes"] == 3
+
+
+def test_rollouts_in_worker_processes_give_one_processs_run_and_resume_it(tmp_path):
+    """train(workers=2): each worker keeps its copies of the env and plays its block of every
+    iteration's rollouts, seeded as the same rows of one env: the results of one process,
+    with InvertedPendulum's early ends; a run cut in one process resumes in two."""
+    pytest.importorskip("mujoco")
+    from tests.helpers import killed_while_publishing
+
+    def run(out, resume=False, **where):
+        return train(GymFactory("InvertedPendulum-v5"), ["pepper-adaptive", "cmaes"], "observation", iterations=3,
+                     rollouts=5, trials=2, out=out, progress=False, checkpoint_every=0.0, resume=resume, **where)
+
+    full = run(tmp_path / "full")
+    assert strip_seconds(run(tmp_path / "two", workers=2)) == strip_seconds(full)  # 10 rows: blocks of 5
+    assert strip_seconds(run(tmp_path / "three", workers=3)) == strip_seconds(full)  # blocks of 4, 4, 2
+    killed_while_publishing("checkpoint.pt", 3, lambda: run(tmp_path / "cut"))
+    assert strip_seconds(run(tmp_path / "cut", resume=True, workers=2)) == strip_seconds(full)
+
+
+def test_workers_need_a_make_env_they_can_build(tmp_path):
+    with pytest.raises(ValueError, match="does not pickle"):
+        train(lambda num_envs: GymFactory("Pendulum-v1")(num_envs), workers=2, iterations=1, progress=False)
+    with pytest.raises(ValueError, match="takes num_envs"):
+        train(lambda: GymFactory("Pendulum-v1")(), workers=2, iterations=1, progress=False)
+    with pytest.raises(ValueError, match="workers must be a whole number"):
+        train(GymFactory("Pendulum-v1"), workers=0, iterations=1, progress=False)

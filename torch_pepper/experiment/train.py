@@ -12,19 +12,30 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.envs import EnvBase, TransformedEnv
 
-from ..envs.building import build_envs, default_init_variance, env_name, episode_length, mean_square_norm, probe_length
+from ..envs.building import (
+    _make,
+    _takes_num_envs,
+    build_envs,
+    default_init_variance,
+    env_name,
+    episode_length,
+    mean_square_norm,
+    probe_length,
+)
 from ..envs.feature_transforms import FEATURE_KINDS, TimeFeatures, feature_transform, find_transform, statistics
-from ..envs.rollouts import EnvEpisodes, EnvSetupError, action_dim, flat_batch
+from ..envs.rollouts import EnvEpisodes, EnvSetupError, FeaturedEnvPlayers, action_dim, flat_batch
 from ..functional import valid_mask
 from ..names import DEFAULT_ALGORITHM, DEFAULT_FEATURES, SPACES, missing_extra
 from ..objectives.weighting import make_weighting
@@ -170,6 +181,8 @@ def train(
     logger=None,
     extra: dict | None = None,
     name: str | None = None,
+    workers: int = 1,
+    cluster: str | None = None,
     **settings,
 ) -> dict:
     """Learn a policy ``a_t = Theta phi_t`` on the env ``make_env()`` returns.
@@ -196,6 +209,18 @@ def train(
         extra: more entries for the run's configuration (``results.json``'s ``"config"``).
         name: ``results.json``'s ``"task"`` (a resume checks it); default the env's name
             (its Gymnasium id, or its class name).
+        workers: ``> 1``: the rollouts of every iteration are played in that many worker
+            processes, each keeping ``make_env(num_envs=m)`` for its ``m = ceil(trials x
+            rollouts / workers)`` rows between iterations (``make_env`` must take ``num_envs``
+            and be picklable: a module-level function, a ``functools.partial``,
+            :class:`~torch_pepper.envs.GymFactory`). The results equal one process's for an
+            env that seeds its row ``i`` with the seed plus ``i`` (a Gymnasium vector env).
+            The evaluations of the mean policies stay in this process.
+        cluster: ``"ray"``, ``"auto"`` or ``"ray://HOST:PORT"``: the same workers as Ray
+            actors of that cluster (``workers`` of them, default 1 per CPU of the cluster),
+            with the same results; a dead actor's rows are played again by a fresh one, with
+            a warning. Neither is part of the run's configuration: a run started locally
+            resumes on a cluster and back.
 
     Returns:
         the ``results.json`` dict: ``{"task", "config", "algorithms": {NAME: {"return_mean":
@@ -215,9 +240,19 @@ def train(
     elif positional or settings:
         raise ValueError(f"train takes its settings as config= or as keywords, not both: drop "
                          f"{', '.join([*positional, *settings])} or put them into the TrainConfig")
-    env, eval_base, first = build_envs(make_env, config.trials, config.rollouts)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a whole number >= 1, got {workers!r}")
+    spread = cluster is not None or workers > 1
+    if spread:
+        _check_spread(make_env, cluster)
+        env, eval_base = None, _make(make_env, config.trials)  # the rollouts' envs live in the workers
+        first = eval_base
+    else:
+        env, eval_base, first = build_envs(make_env, config.trials, config.rollouts)
+    pool = None
     try:
-        task, cfg, layout = _env_task(make_env, env, eval_base, first, config, name, extra)
+        spread_over = (lambda players: _pool(players, workers, cluster)) if spread else None
+        task, cfg, layout, pool = _env_task(make_env, env, eval_base, first, config, name, extra, spread_over)
         with tempfile.TemporaryDirectory(prefix="torch-pepper-") as scratch:
             folder = Path(scratch if out is None else out)
             with locked_folder(folder):  # policies.pt too
@@ -227,8 +262,38 @@ def train(
                     atomic_save(lambda path: torch.save(policies, path), folder / "policies.pt")
         return results
     finally:
-        for e in {id(x): x for x in (env, eval_base, first)}.values():
+        if pool is not None:
+            pool.close()
+        for e in {id(x): x for x in (env, eval_base, first) if x is not None}.values():
             e.close(raise_if_closed=False)
+
+
+def _check_spread(make_env: Callable[..., EnvBase], cluster: str | None) -> None:
+    """Refuse what the workers cannot build, before any env is."""
+    if cluster is not None:
+        from ..cluster import check_cluster
+
+        check_cluster(cluster)
+    if not _takes_num_envs(make_env):
+        raise ValueError("train(workers > 1 or cluster=...) builds make_env(num_envs=m) in each worker: give a "
+                         "make_env that takes num_envs (e.g. torch_pepper.envs.GymFactory(env_id)), or workers=1")
+    if cluster is None:  # Ray ships make_env with cloudpickle, which takes lambdas too
+        try:
+            pickle.dumps(make_env)
+        except Exception as exc:
+            raise ValueError(f"train(workers > 1) sends make_env to worker processes, and it does not pickle "
+                             f"({type(exc).__name__}: {exc}): give a module-level function, a functools.partial "
+                             "of one, or torch_pepper.envs.GymFactory(env_id), not a lambda or a local "
+                             "function") from None
+
+
+def _pool(players: FeaturedEnvPlayers, workers: int, cluster: str | None):
+    """The workers that play the rollouts: local processes, or Ray actors of ``cluster``."""
+    from ..envs.player_pool import PlayerPool, RayPlayerPool
+
+    if cluster is None:
+        return PlayerPool(workers, players, label="train")
+    return RayPlayerPool(cluster, None if workers == 1 else workers, players, label="train")
 
 
 def _episode_steps(make_env: Callable[..., EnvBase], first: EnvBase, config: TrainConfig) -> int:
@@ -243,28 +308,31 @@ def _episode_steps(make_env: Callable[..., EnvBase], first: EnvBase, config: Tra
     return T
 
 
-def _env_task(make_env, env: EnvBase, eval_base: EnvBase, first: EnvBase, config: TrainConfig, name: str | None,
-              extra: dict | None) -> tuple[Task, RunConfig, dict]:
-    """The task of the envs, the run's configuration, and the feature layout that
-    ``policies.pt`` records beside each mean policy."""
+def _env_task(make_env, env: EnvBase | None, eval_base: EnvBase, first: EnvBase, config: TrainConfig,
+              name: str | None, extra: dict | None, spread_over: Callable | None = None) -> tuple[Task, RunConfig, dict, Any]:
+    """The task of the envs, the run's configuration, the feature layout that ``policies.pt``
+    records beside each mean policy, and the pool of workers that play the rollouts
+    (``env`` None: ``spread_over(build)`` makes it from the builder of their players; else None)."""
     c = config
     T, label = _episode_steps(make_env, first, c), env_name(first)
     for e in (env, eval_base):
-        flat_batch(e)  # refuses more than one batch dim
+        if e is not None:
+            flat_batch(e)  # refuses more than one batch dim
     # the passes stop at T themselves: a StepCounter is needed only for the time features
     transform = dict(max_steps=T if "time" in c.features else None, num_features=c.num_features,
                      observation_keys=c.observation_keys)
-    rollout_env = TransformedEnv(env, feature_transform(c.features, **transform), auto_unwrap=False)
-    eval_env = rollout_env if eval_base is env else TransformedEnv(
-        eval_base, feature_transform(c.features, **transform), auto_unwrap=False)
-    action_spec = rollout_env.action_spec
+    eval_env = TransformedEnv(eval_base, feature_transform(c.features, **transform), auto_unwrap=False)
+    rollout_env = eval_env if env is eval_base else None if env is None else TransformedEnv(
+        env, feature_transform(c.features, **transform), auto_unwrap=False)
+    action_spec = eval_env.action_spec
     if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
         raise EnvSetupError(f"train needs continuous actions; {label} has {type(action_spec).__name__} "
                             f"actions of dtype {action_spec.dtype}")
-    d, p = action_dim(rollout_env), rollout_env.observation_spec["features"].shape[-1]
+    d, p = action_dim(eval_env), eval_env.observation_spec["features"].shape[-1]
+    pool = None if env is not None else spread_over(FeaturedEnvPlayers(make_env, c.features, transform, T, c.common_starts))
     episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=c.trials, seed=c.seed,
-                           eval_episodes=c.eval_episodes, common_starts=c.common_starts)
-    obs, time = episodes.observation["rollout"], find_transform(rollout_env, TimeFeatures)
+                           eval_episodes=c.eval_episodes, common_starts=c.common_starts, pool=pool)
+    obs, time = episodes.observation["rollout"], find_transform(eval_env, TimeFeatures)
     init_variance = c.init_variance
     if init_variance is None:
         init_variance = default_init_variance(mean_square_norm(time, obs), episodes.bounds)
@@ -283,9 +351,9 @@ def _env_task(make_env, env: EnvBase, eval_base: EnvBase, first: EnvBase, config
                 weighting=c.weighting, space=c.space)
     layout = dict(features=c.features, max_steps=T, env=label, num_features=None if time is None else time.num_features,
                   observation_keys=None if obs is None else list(obs.in_keys),
-                  action_shape=tuple(action_spec.shape[len(env.batch_size):]), action_dtype=action_spec.dtype,
+                  action_shape=tuple(action_spec.shape[len(eval_base.batch_size):]), action_dtype=action_spec.dtype,
                   bounds=episodes.bounds)
-    return task, cfg, layout
+    return task, cfg, layout, pool
 
 
 def _metrics(td: TensorDictBase, search) -> dict[str, Tensor]:

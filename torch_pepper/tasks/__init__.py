@@ -270,6 +270,9 @@ GYM = TaskSpec(
         # train's defaults (names.py)
         features=DEFAULT_FEATURES, max_steps=None, weighting="reps", temperature=None, space=None,
         eval_episodes=1, common_starts=False,
+        # the rollouts in this process: a MuJoCo step takes tens of microseconds, and two
+        # worker processes pay off only for long episodes (HalfCheetah: benchmarks/cluster.py)
+        workers=1,
     )),
     options=(
         TaskOption("env_id", str, "the Gymnasium env id", in_config=True, metavar="ENV_ID", positional=True),
@@ -289,6 +292,10 @@ GYM = TaskSpec(
         TaskOption("space", one_of(*SPACES), "where EM fits its exploration: parameter (each "
                    "rollout's Theta; default with observation features) or action (every step's action)",
                    in_config=True, metavar="S"),
+        TaskOption("workers", whole_number(1), "processes playing each iteration's rollouts, each keeping its "
+                   "copies of the env (the results equal one process's; with --cluster, Ray actors, default "
+                   "one per CPU)", in_config=False, metavar="N"),
+        CLUSTER,
     ),
 )
 

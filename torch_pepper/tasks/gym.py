@@ -19,11 +19,13 @@ from ..envs.saved_policy import MeanPolicyActor, load_policy
 FRAMES = 8
 
 
-def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -> dict:
+def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, workers: int = 1,
+        cluster: str | None = None) -> dict:
     """Train every algorithm of ``cfg`` on ``cfg.extra["env_id"]``; see the module docstring.
 
     ``cfg.extra``: ``env_id`` and :class:`~torch_pepper.experiment.train.TrainConfig`'s own
     settings (``features``, ``max_steps``, ``weighting``, ``temperature``, ``space``, ...).
+    ``workers``, ``cluster``: where the rollouts are played (:func:`~torch_pepper.train`'s).
     """
     os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders offscreen, without a display
     from ..envs.gym import GymFactory
@@ -32,7 +34,8 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None) -
 
     out, env_id = Path(out), cfg.extra["env_id"]
     results = train(GymFactory(env_id), config=TrainConfig.from_run_config(cfg), out=out, resume=resume,
-                    progress=progress, logger=logger, extra={"env_id": env_id}, name="gym")
+                    progress=progress, logger=logger, extra={"env_id": env_id}, name="gym", workers=workers,
+                    cluster=cluster)
     plot_curves(results, out / "curves.png", ylabel="return of the mean policy")
     algo = next(iter(results["algorithms"]))
     try:
