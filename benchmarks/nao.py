@@ -14,9 +14,9 @@ the ratios are taken between best times; the median is printed beside it.
 
 Physics-only time: pybullet's ``stepSimulation`` is wrapped with a timer in this process,
 so the in-process runs report the seconds spent inside the physics engine. Worker ``i`` of
-2 simulates the episodes ``i * c .. (i + 1) * c - 1`` (``c = ceil(rollouts / 2)``), so each
-share is also run in this process; the slower share's physics time is the floor of a
-2-worker iteration on an ideal machine. Two processes do not run at twice the speed of one
+2 simulates the episodes ``i, i + 2, i + 4, ...``, so each share is also run in this
+process; the slower share's physics time is the floor of a 2-worker iteration on an ideal
+machine. Two processes do not run at twice the speed of one
 on every host (shared cores, frequency limits), so the host's own speed-up of two
 CPU-bound Python processes over one is measured first and printed beside it.
 """
@@ -24,7 +24,6 @@ CPU-bound Python processes over one is measured first and printed beside it.
 from __future__ import annotations
 
 import argparse
-import math
 import multiprocessing as mp
 import os
 import statistics
@@ -108,11 +107,10 @@ def main(argv=None) -> None:
     print(f"in-process : {t_in:6.2f} s/iteration, {phys:.2f} s of it physics ({phys / t_in:.0%}; median "
           f"{statistics.median(r[0] for r in runs):.2f} s; {fallen:.0%} of the last draw fell)")
     env.close()
-    c = math.ceil(args.rollouts / 2)
     shares = []
-    for lo in range(0, args.rollouts, c):
-        part = NaoOneLegEnv([min(c, args.rollouts - lo)], settings=settings)
-        shares.append(min(clock.measure(part.episode, th[lo:lo + c])[1] for th in thetas))
+    for worker in range(2):
+        part = NaoOneLegEnv([len(range(worker, args.rollouts, 2))], settings=settings)
+        shares.append(min(clock.measure(part.episode, th[worker::2])[1] for th in thetas))
         part.close()
     floor = max(shares)
     print(f"physics of each 2-worker share: {', '.join(f'{s:.2f}' for s in shares)} s "
