@@ -31,6 +31,8 @@ def ray_cluster():
     """A Ray cluster of two nodes with one CPU each, on this machine, this process connected
     to it (the tests pass ``"auto"`` to join it); shut down after this module's tests, so
     that its processes leave the rest of the suite alone."""
+    # a loaded host starts a node slowly: Ray's default wait for its registration is 30 s
+    os.environ.setdefault("RAY_raylet_start_wait_time_s", "120")
     nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
     nodes.add_node(num_cpus=1)
     # the workers import the tests' own hooks as pytest's process does: the repository on their path

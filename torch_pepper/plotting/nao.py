@@ -34,7 +34,7 @@ def save_pose_grid(path, images: Sequence, titles: Sequence[str] | None = None, 
     ncols = ncols or min(n, 5)
     nrows = math.ceil(n / ncols)
     h, w = images[0].shape[:2]
-    fig, axes = plt.subplots(nrows, ncols, figsize=(ncols * w / 100, nrows * h / 100 + 0.3 * nrows),
+    fig, axes = plt.subplots(nrows, ncols, figsize=(ncols * w / 100, nrows * h / 100 + 0.45 * nrows),
                              squeeze=False)
     for i, ax in enumerate(axes.flat):
         ax.axis("off")
@@ -51,16 +51,16 @@ def save_pose_grid(path, images: Sequence, titles: Sequence[str] | None = None, 
 
 
 def pose_title(label: str, metrics: Mapping[str, float]) -> str:
-    """``"<label>: left sole 5.4 cm up, held 2.0 s"``, or ``"<label>: fell"`` (a fallen robot's
-    sole height says nothing).
+    """``"<label>\\nleft sole 5.4 cm up, held 2.0 s"``, or ``"<label>\\nfell"`` (a fallen robot's
+    sole height says nothing): two lines, so that the titles of side-by-side panels stay apart.
 
     >>> pose_title("trial 0", {"left_foot_height": -0.0004, "held_seconds": 0.0, "fallen": False})
-    'trial 0: left sole 0.0 cm up, held 0.0 s'
+    'trial 0\\nleft sole 0.0 cm up, held 0.0 s'
     """
     if metrics["fallen"]:
-        return f"{label}: fell"
+        return f"{label}\nfell"
     cm = round(100 * metrics["left_foot_height"], 1) + 0.0  # + 0.0: no "-0.0"
-    return f"{label}: left sole {cm:.1f} cm up, held {metrics['held_seconds']:.1f} s"
+    return f"{label}\nleft sole {cm:.1f} cm up, held {metrics['held_seconds']:.1f} s"
 
 
 def plot_pose_figures(means: Mapping[int, object], out: Path, pose: Callable, algo: str) -> list[Path]:
