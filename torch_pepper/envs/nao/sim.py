@@ -188,8 +188,8 @@ class NaoSim:
     def head_height(self) -> float:
         """m: height of the head sphere's centre."""
         ls = p.getLinkState(self.robot, self.head, computeForwardKinematics=1, **self._k())
-        rot = np.array(p.getMatrixFromQuaternion(ls[5])).reshape(3, 3)
-        return float(ls[4][2] + rot[2] @ np.array([0.0, 0.0, 0.055]))
+        # the centre is 5.5 cm along the head link's z axis: only the z row's z entry counts
+        return float(ls[4][2] + p.getMatrixFromQuaternion(ls[5])[8] * 0.055)
 
     def _up_vector(self) -> np.ndarray:
         _, orn = self.torso_pose()
@@ -213,7 +213,7 @@ class NaoSim:
         ):
             return True, True
         up = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3) @ self._link_z
-        cosang = float(np.clip(up @ self.stand_up, -1.0, 1.0))
+        cosang = max(-1.0, min(1.0, float(up @ self.stand_up)))
         if math.acos(cosang) > self.settings.fall_tilt or self.head_height() < self.settings.fall_head_height:
             return True, False
         for c in p.getContactPoints(self.robot, self.plane, **k):
