@@ -2,14 +2,15 @@
 on HalfCheetah: 1 and 2 Ray actors against 1 and 2 local workers, on one local Ray cluster of
 two nodes with one CPU each (``ray.cluster_utils.Cluster``), all in one run.
 
-    python benchmarks/cluster.py [--tasks nao,halfcheetah] [--rollouts 20] [--repeats 5]
+    python benchmarks/cluster.py [--tasks nao,halfcheetah] [--rollouts 20] [--trials 2] [--repeats 5]
 
 - ``nao``: one ``episode`` call of ``NaoRolloutPool`` (local) and ``NaoRayPool`` (Ray) on
   ``rollouts`` draws ``theta ~ N(0, 0.01)``, ``(26, 2)`` each.
 - ``halfcheetah``: one rollout call of ``train``'s episodes (``EnvEpisodes`` with a
   ``PlayerPool`` or a ``RayPlayerPool`` of players of ``HalfCheetah-v5`` with observation
-  features): ``rollouts`` episodes of 1000 steps, ``Theta ~ N(0, 0.01)``, ``(6, 18)`` each;
-  worker ``k`` of ``W`` plays its block of ``rollouts / W`` rows. Needs the ``[gym]`` extra.
+  features): ``trials x rollouts`` episodes of 1000 steps (a run of ``--trials`` learners),
+  ``Theta ~ N(0, 0.01)``, ``(6, 18)`` each; worker ``k`` of ``W`` plays its block of
+  ``trials x rollouts / W`` rows. Needs the ``[gym]`` extra.
 
 Start-up (processes, actors, simulators) is excluded: every configuration plays one call
 first. Every time is the best of ``--repeats`` calls on the same draws for every
@@ -46,7 +47,7 @@ def timed(call, draws: list[torch.Tensor]) -> tuple[float, float, list]:
     return min(seconds), statistics.median(seconds), results
 
 
-def nao(rollouts: int, repeats: int):
+def nao(rollouts: int, repeats: int, trials: int):
     """The draws and ``make(kind, workers) -> (call, close)`` of the NAO episodes."""
     from torch_pepper.envs.nao import NaoRolloutPool
     from torch_pepper.envs.nao.ray_pool import NaoRayPool
@@ -61,7 +62,7 @@ def nao(rollouts: int, repeats: int):
     return draws, make
 
 
-def halfcheetah(rollouts: int, repeats: int):
+def halfcheetah(rollouts: int, repeats: int, trials: int):
     """The draws and ``make(kind, workers) -> (call, close)`` of HalfCheetah's rollouts as ``train`` plays them."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     from torchrl.envs import TransformedEnv
@@ -74,12 +75,13 @@ def halfcheetah(rollouts: int, repeats: int):
     T, transform = 1000, dict(max_steps=None, num_features=None, observation_keys=None)
     players = FeaturedEnvPlayers(GymFactory("HalfCheetah-v5"), "observation", transform, T)
     g = torch.Generator().manual_seed(0)
-    draws = [0.1 * torch.randn(1, rollouts, 6, 18, generator=g, dtype=torch.float64) for _ in range(repeats)]
+    draws = [0.1 * torch.randn(trials, rollouts, 6, 18, generator=g, dtype=torch.float64) for _ in range(repeats)]
 
     def make(kind: str, workers: int):
         pool = PlayerPool(workers, players) if kind == "local" else RayPlayerPool("auto", workers, players)
-        evaluation = TransformedEnv(GymFactory("HalfCheetah-v5")(num_envs=1), feature_transform("observation", **transform))
-        episodes = EnvEpisodes(None, evaluation, max_steps=T, groups=1, seed=0, pool=pool)
+        evaluation = TransformedEnv(GymFactory("HalfCheetah-v5")(num_envs=trials),
+                                    feature_transform("observation", **transform))
+        episodes = EnvEpisodes(None, evaluation, max_steps=T, groups=trials, seed=0, pool=pool)
 
         def call(theta):
             episodes.restart()  # every call from the same statistics and seeds
@@ -98,6 +100,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", default="nao,halfcheetah")
     parser.add_argument("--rollouts", type=int, default=20)
+    parser.add_argument("--trials", type=int, default=2, help="HalfCheetah's learners (NAO: one)")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -111,7 +114,7 @@ def main() -> None:
     print(f"{args.rollouts} rollouts per iteration, {os.cpu_count()} CPU cores, best of {args.repeats}")
     try:
         for task in args.tasks.split(","):
-            draws, make = {"nao": nao, "halfcheetah": halfcheetah}[task](args.rollouts, args.repeats)
+            draws, make = {"nao": nao, "halfcheetah": halfcheetah}[task](args.rollouts, args.repeats, args.trials)
             times, results = {}, {}
             for workers in (1, 2):
                 for kind in ("local", "ray"):
