@@ -195,46 +195,30 @@ def t_ip() -> str:
     return _table(["algorithm", "trials at 1000 after 20 iterations", "wall time", "measured"], rows)
 
 
-NAO_POINTS = (1, 2, 3, 4, 5, 10, 15, 20, 25, 30)
-
-
-def _nao_counts(e: dict, key: str = "success_mean") -> list[int]:
-    """Per iteration (0 = the start), how many of the trials' mean policies had ``key``."""
-    return [round(x * len(e["final"]["return"])) for x in e[key]]
-
-
-def t_nao_thirty() -> str:
+def t_nao_adaptive() -> str:
     rows = []
-    for algo in ("pepper-adaptive", "pepper"):
-        for seed in (0, 1):
-            e = load(f"nao_s{seed}")["algorithms"][algo]
-            won, fell = _nao_counts(e), _nao_counts(e, "fallen_mean")[1:]
-            cells = [str(won[i]) for i in NAO_POINTS]
-            cells[-1] = f"**{cells[-1]}**"
-            heights = [h * 100 for h, ok in zip(e["final"]["left_foot_height"], e["final"]["success"]) if ok]
-            rows.append([algo, str(seed), " / ".join(cells), f"{sum(f > 0 for f in fell)} ({max(fell)})",
-                         f"{min(heights):.1f}-{max(heights):.1f}" if heights else "-"])
-    return _table(["algorithm", "seed", "successes after iteration " + " / ".join(map(str, NAO_POINTS)),
-                   "iterations (of 30) with a mean policy fallen (most at once)",
-                   "sole height of the successes at 30, cm"], rows)
+    for seed in (0, 1):
+        e = load(f"nao_adaptive_s{seed}")["algorithms"]["pepper-adaptive"]
+        s = e["successes"]
+        rows.append([str(seed), " / ".join(str(s[str(i)]) for i in range(1, 6)),
+                     f"{round(e['fallen_mean'][5] * len(e['final']['return']))}", f"{e['seconds']:.0f}"])
+    return _table(["seed", "successes after 1 / 2 / 3 / 4 / 5", "mean policies fallen at 5", "seconds"], rows)
 
 
 def t_nao_peers() -> str:
-    """The first five NAO iterations of every algorithm, seed 0: pepper-adaptive's and pepper's
-    from their 30-iteration run, the peers' from one five-iteration run."""
-    rows = []
-    for name in ("nao_s0", "nao_peers"):
-        for algo, e in load(name)["algorithms"].items():
-            won, fell = _nao_counts(e), _nao_counts(e, "fallen_mean")
-            seconds = "-" if name == "nao_s0" else f"{e['seconds']:.0f}"
-            rows.append([algo, " / ".join(str(won[i]) for i in range(1, 6)), str(fell[5]), seconds])
-    return _table(["algorithm", "successes after iteration 1 / 2 / 3 / 4 / 5", "mean policies fallen at 5",
-                   "seconds"], rows)
+    """The first five NAO iterations of every algorithm: pepper-adaptive's from its run at seed 0,
+    the others as recorded."""
+    e = load("nao_adaptive_s0")["algorithms"]["pepper-adaptive"]
+    s = e["successes"]
+    own = ["pepper-adaptive", " / ".join(str(s[str(i)]) for i in range(1, 6)),
+           f"{round(e['fallen_mean'][5] * len(e['final']['return']))}", f"{e['seconds']:.0f} (a loaded host)"]
+    r = load("nao_earlier")["peers"]
+    return _table(r["header"], [own] + r["rows"])
 
 
 TABLES = {
     "nao-peers": t_nao_peers,
-    "nao-thirty": t_nao_thirty,
+    "nao-thirty": lambda: _recorded("nao_earlier", "thirty"),
     "nao-variants": lambda: _recorded("nao_earlier", "variants"),
     "arm": lambda: _curve_table("arm", THESIS),
     "arm-all": lambda: _curve_table("arm_all", seconds=True),
@@ -246,6 +230,7 @@ TABLES = {
     "reacher": lambda: _recorded("gym_earlier", "reacher"),
     "halfcheetah": lambda: _recorded("gym_earlier", "halfcheetah"),
     "reacher-eval": lambda: _recorded("gym_earlier", "reacher_eval"),
+    "nao-adaptive": t_nao_adaptive,
 }
 
 

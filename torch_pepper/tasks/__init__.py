@@ -212,7 +212,7 @@ NAO = TaskSpec(
         latent_dim=5,
         # s0 = 0.01 rad^2 per parameter (0.1 rad = 5.7 deg standard deviation), half in W, half
         # in D: about a third of the first rollouts fall, so enough stand to learn from, and the
-        # scripted lift's offsets (0.25-0.8 rad) are a few standard deviations away (the values
+        # scripted lift's offsets (0.25-0.7 rad) are a few standard deviations away (the values
         # tried and what they gave: docs/design.md, "NAO").
         init_variance=0.01,
         # rad^2: a numerical floor only (EM does not collapse NAO's exploration)

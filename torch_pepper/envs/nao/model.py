@@ -59,7 +59,7 @@ def actions_from_theta(theta: torch.Tensor) -> torch.Tensor:
 
 
 def scripted_lift_theta(
-    shift: float = 0.25, lift: float = 0.4, dtype: torch.dtype = torch.float32
+    shift: float = 0.25, lift: float = 0.35, dtype: torch.dtype = torch.float32
 ) -> torch.Tensor:
     """A hand-made parameter matrix ``theta`` (26, 2): weight shift, then left-leg lift.
 
@@ -81,6 +81,6 @@ def scripted_lift_theta(
     return theta
 
 
-def scripted_lift_actions(shift: float = 0.25, lift: float = 0.4) -> torch.Tensor:
+def scripted_lift_actions(shift: float = 0.25, lift: float = 0.35) -> torch.Tensor:
     """The per-step action offsets (T=5, 26) of :func:`scripted_lift_theta`."""
     return actions_from_theta(scripted_lift_theta(shift, lift))

@@ -28,12 +28,9 @@ class NaoSimSettings:
 
     time_step: float = 1.0 / 240.0
     """s: the physics time step."""
-    solver_iterations: int = 25
-    """pybullet's ``numSolverIterations`` (its default is 50). 25 makes a step 1.4x as fast;
-    measured against 50 and 100 on the scripted lift and 29 variations of it, the final sole
-    heights moved 0.5 cm on average from 100's (50: 0.4 cm) and 27 of 30 successes agreed,
-    and PePPER's success counts over 10 trials after 5 and 30 iterations (seeds 0 and 1: 3, 1,
-    6, 5) stayed near 50's (3, 3, 8, 8); see docs/design.md, "NAO"."""
+    solver_iterations: int = 50
+    """pybullet's ``numSolverIterations`` (pybullet's default). 25 makes a NAO iteration 0.72x
+    as long but lowers the lifts the same commands give (docs/design.md, "nao")."""
     step_seconds: float = 0.4
     """s: the minimum-jerk ramp of one movement step."""
     hold_seconds: float = 2.0

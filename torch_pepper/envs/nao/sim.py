@@ -3,7 +3,7 @@
 pybullet is imported by :func:`~torch_pepper.envs.nao.loader.import_pybullet` when the first
 :class:`NaoSim` is built (not when this module is imported), without its banner.
 
-pybullet runs with 1/240 s time steps, 25 solver iterations,
+pybullet runs with 1/240 s time steps, 50 solver iterations,
 ``deterministicOverlappingPairs=1``, lateral friction 1.0 on feet and ground, no
 self-collision, ``URDF_USE_INERTIA_FROM_FILE``, and ``POSITION_CONTROL`` with force = URDF
 effort, position gain 0.3, velocity gain 1.0 (:class:`NaoSimSettings`). The robot starts in
