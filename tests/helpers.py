@@ -95,6 +95,11 @@ def killed_while_publishing(name: str, n: int, fn) -> None:
     the file written to its temporary name."""
 
     def child() -> None:
+        import torch
+
+        # an OpenMP thread pool of the parent does not survive the fork: a parallel op would
+        # wait for its threads for good; one thread runs every op inline
+        torch.set_num_threads(1)
         calls, publish = [0], storage._publish
 
         def dying_publish(tmp, path):

@@ -16,7 +16,7 @@ from .feature_transforms import ObservationFeatures, TimeFeatures, find_transfor
 from .rollouts import EnvSetupError, innermost
 
 __all__ = ["ACTION_SPREAD", "PROBE_STEPS", "build_envs", "default_init_variance", "env_name", "episode_length",
-           "mean_square_norm", "probe_length"]
+           "make_checked", "mean_square_norm", "probe_length", "takes_num_envs"]
 
 #: The initial exploration's action standard deviation, as a fraction of each action
 #: dimension's half range (of 1 for unbounded actions): 0.5, a quarter of the range, as
@@ -79,7 +79,7 @@ def probe_length(make_env: Callable[..., EnvBase]) -> int:
     ``UserWarning`` that says so: the ``T`` of time features for an env that ends every
     episode after a fixed number of steps but declares no time limit. An
     :class:`EnvSetupError` naming ``max_steps`` if it has not ended after :data:`PROBE_STEPS`."""
-    env = _make(make_env, 1) if _takes_num_envs(make_env) else _make(make_env)
+    env = make_checked(make_env, 1) if takes_num_envs(make_env) else make_checked(make_env)
     try:
         zero = env.action_spec.zero()
         td = env.rollout(PROBE_STEPS, lambda td: td.set("action", zero), break_when_any_done=True)
@@ -94,14 +94,16 @@ def probe_length(make_env: Callable[..., EnvBase]) -> int:
     return T
 
 
-def _takes_num_envs(make_env: Callable[..., EnvBase]) -> bool:
+def takes_num_envs(make_env: Callable[..., EnvBase]) -> bool:
+    """Whether ``make_env`` takes a ``num_envs`` keyword (it then builds batched copies)."""
     try:
         return "num_envs" in inspect.signature(make_env).parameters
     except (TypeError, ValueError):  # a builtin or C callable: no signature to read
         return False
 
 
-def _make(make_env: Callable[..., EnvBase], num_envs: int | None = None) -> EnvBase:
+def make_checked(make_env: Callable[..., EnvBase], num_envs: int | None = None) -> EnvBase:
+    """``make_env()`` (or ``make_env(num_envs=n)``), refused with a ``TypeError`` unless a torchrl ``EnvBase``."""
     env = make_env() if num_envs is None else make_env(num_envs=num_envs)
     if not isinstance(env, EnvBase):
         raise TypeError("make_env() must return a torchrl EnvBase (e.g. torchrl.envs.GymEnv(...)), "
@@ -113,10 +115,10 @@ def build_envs(make_env: Callable[..., EnvBase], trials: int, rollouts: int) -> 
     """The rollout env, the evaluation env (possibly the same) and the first env made (to read
     the env's name and time limit from): batched as asked where ``make_env`` takes
     ``num_envs``, else as it comes (an unbatched env: ``SerialEnv`` copies)."""
-    if _takes_num_envs(make_env):
-        env = _make(make_env, trials * rollouts)
-        return env, (env if trials == trials * rollouts else _make(make_env, trials)), env
-    env = _make(make_env)
+    if takes_num_envs(make_env):
+        env = make_checked(make_env, trials * rollouts)
+        return env, (env if trials == trials * rollouts else make_checked(make_env, trials)), env
+    env = make_checked(make_env)
     if env.batch_size:
         return env, env, env  # the evaluation pads its rows to the env's batch
     copies = SerialEnv(rollouts, make_env) if rollouts > 1 else env

@@ -207,10 +207,9 @@ class FeaturedEnvPlayers:
     dtype: torch.dtype = torch.float64
 
     def __call__(self, m: int) -> PassPlayer:
-        env = self.make_env(num_envs=m)
-        if not isinstance(env, EnvBase):
-            raise TypeError(f"make_env(num_envs={m}) must return a torchrl EnvBase, got {type(env).__name__}")
-        featured = TransformedEnv(env, feature_transform(self.features, **self.transform), auto_unwrap=False)
+        from .building import make_checked  # building imports this module
+
+        featured = TransformedEnv(make_checked(self.make_env, m), feature_transform(self.features, **self.transform), auto_unwrap=False)
         return PassPlayer(featured, max_steps=self.max_steps, dtype=self.dtype, common_starts=self.common_starts)
 
 

@@ -25,8 +25,8 @@ from torch import Tensor
 from torchrl.envs import EnvBase, TransformedEnv
 
 from ..envs.building import (
-    _make,
-    _takes_num_envs,
+    make_checked,
+    takes_num_envs,
     build_envs,
     default_init_variance,
     env_name,
@@ -245,7 +245,7 @@ def train(
     spread = cluster is not None or workers > 1
     if spread:
         _check_spread(make_env, cluster)
-        env, eval_base = None, _make(make_env, config.trials)  # the rollouts' envs live in the workers
+        env, eval_base = None, make_checked(make_env, config.trials)  # the rollouts' envs live in the workers
         first = eval_base
     else:
         env, eval_base, first = build_envs(make_env, config.trials, config.rollouts)
@@ -274,7 +274,7 @@ def _check_spread(make_env: Callable[..., EnvBase], cluster: str | None) -> None
         from ..cluster import check_cluster
 
         check_cluster(cluster)
-    if not _takes_num_envs(make_env):
+    if not takes_num_envs(make_env):
         raise ValueError("train(workers > 1 or cluster=...) builds make_env(num_envs=m) in each worker: give a "
                          "make_env that takes num_envs (e.g. torch_pepper.envs.GymFactory(env_id)), or workers=1")
     if cluster is None:  # Ray ships make_env with cloudpickle, which takes lambdas too
