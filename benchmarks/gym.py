@@ -9,7 +9,7 @@ with observation features ``[(s - loc) / scale, 1]`` and actions clipped to the 
 for ``steps`` steps (HalfCheetah never ends early):
 
 - ``plain``: ``gymnasium.make_vec(..., vectorization_mode="sync")`` and a numpy loop.
-- ``train``: one :class:`torch_pepper.envs.rollouts.EnvEpisodes` call, the whole of ``train``'s
+- ``train``: one :class:`torch_pepper.envs.env_episodes.EnvEpisodes` call, the whole of ``train``'s
   per-iteration sampling (through torchrl's ``GymWrapper`` and transforms).
 - ``train iteration``: a whole ``train`` iteration (sampling, the EM update, and the
   evaluation of the mean policy on one more episode, stepped alone), from a 5-iteration
@@ -65,7 +65,7 @@ def plain_loop(env_id: str, theta: np.ndarray, loc, scale, steps: int, seed: int
 def train_sampling(env_id: str, theta: torch.Tensor, loc, scale, steps: int, seed: int) -> float:
     from torch_pepper.envs import GymFactory
     from torch_pepper.envs.feature_transforms import feature_transform
-    from torch_pepper.envs.rollouts import EnvEpisodes
+    from torch_pepper.envs.env_episodes import EnvEpisodes
     from torchrl.envs import TransformedEnv
 
     n = theta.shape[0]

@@ -1,4 +1,4 @@
-"""How a gym run's episodes are played (``envs/rollouts.py``): common random numbers
+"""How a gym run's episodes are played (``envs/env_episodes.py``): common random numbers
 (``common_starts``) for envs with random starts."""
 
 import pytest
@@ -7,7 +7,8 @@ from torchrl.envs import PendulumEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torch_pepper.envs import GymFactory, with_features
-from torch_pepper.envs.rollouts import EnvEpisodes, EnvSetupError
+from torch_pepper.envs.env_episodes import EnvEpisodes
+from torch_pepper.envs.rollouts import EnvSetupError
 
 pytest.importorskip("gymnasium")  # the [gym] extra
 torch.set_num_threads(1)

@@ -1,4 +1,4 @@
-"""``train``'s settings (``experiment/train.py``): ``TrainConfig`` and what ``train`` refuses."""
+"""``train``'s settings (``experiment/train.py``, ``experiment/train_config.py``): ``TrainConfig`` and what ``train`` refuses."""
 
 import dataclasses
 
@@ -9,7 +9,7 @@ from torchrl.envs import PendulumEnv
 from tests.helpers import QUIET, strip_seconds
 from torch_pepper import train
 from torch_pepper.experiment import RunConfig
-from torch_pepper.experiment.train import TrainConfig
+from torch_pepper.experiment.train_config import TrainConfig
 from torch_pepper.tasks import TASKS
 
 torch.set_num_threads(1)

@@ -18,7 +18,7 @@ import importlib
 _EXPORTS = {
     "EpisodeSource": ".task", "IterationHook": ".task", "Task": ".task", "RunConfig": ".config",
     "evaluate_mean": ".loop", "run_algorithm": ".loop", "merge_trials": ".results", "Run": ".run",
-    "run_task": ".run", "train": ".train", "TrainConfig": ".train",
+    "run_task": ".run", "train": ".train", "TrainConfig": ".train_config",
 }
 
 __all__ = list(_EXPORTS)

@@ -23,13 +23,14 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, w
         cluster: str | None = None) -> dict:
     """Train every algorithm of ``cfg`` on ``cfg.extra["env_id"]``; see the module docstring.
 
-    ``cfg.extra``: ``env_id`` and :class:`~torch_pepper.experiment.train.TrainConfig`'s own
+    ``cfg.extra``: ``env_id`` and :class:`~torch_pepper.experiment.train_config.TrainConfig`'s own
     settings (``features``, ``max_steps``, ``weighting``, ``temperature``, ``space``, ...).
     ``workers``, ``cluster``: where the rollouts are played (:func:`~torch_pepper.train`'s).
     """
     os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders offscreen, without a display
     from ..envs.gym import GymFactory
-    from ..experiment.train import TrainConfig, train
+    from ..experiment.train import train
+    from ..experiment.train_config import TrainConfig
     from ..plotting import plot_curves
 
     out, env_id = Path(out), cfg.extra["env_id"]

@@ -3,7 +3,7 @@
 One module per role: :mod:`.urdf` (the robot from the package's ``nao_facts.json``),
 :mod:`.model` (joints, features, theta -> actions, the scripted lift), :mod:`.settings`
 (:class:`NaoSimSettings`), :mod:`.sim` (pybullet physics and measurements, :class:`NaoSim`),
-:mod:`.reward` (the reward, the sole heights, the success rule), :mod:`.env`
+:mod:`.reward` (the reward, the sole heights, the success rule), :mod:`.camera` (its pictures), :mod:`.env`
 (:class:`NaoOneLegEnv`) and :mod:`.pool` (:class:`NaoRolloutPool`). Importing this package
 does not import pybullet; building a :class:`NaoSim` does (without its banner).
 

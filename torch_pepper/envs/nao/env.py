@@ -11,6 +11,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from .camera import render_episode, render_posture
 from .model import JOINT_NAMES, NUM_FEATURES, NUM_STEPS, actions_from_theta, nao_features
 from .settings import NaoSimSettings
 from .sim import NaoSim
@@ -184,8 +185,8 @@ class NaoOneLegEnv(EnvBase):
                 torch.as_tensor(joint_offsets, dtype=torch.float64))
             acts = np.broadcast_to(off, (NUM_STEPS, len(JOINT_NAMES)))
         if simulate:
-            return self.sim.render_episode(acts, width, height)
-        return self.sim.render_posture(acts[-1], width, height)
+            return render_episode(self.sim, acts, width, height)
+        return render_posture(self.sim, acts[-1], width, height)
 
     def close(self, *, raise_if_closed: bool = True):  # noqa: D102
         if self.sim.cid >= 0:  # a closed client holds no states

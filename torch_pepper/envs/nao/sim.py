@@ -63,7 +63,8 @@ class NaoSim:
     """One pybullet DIRECT client with the NAO on a ground plane (no torch, no torchrl).
 
     Owns the physics: the settled standing state, one movement step of one batch element
-    (:meth:`advance`), the measurements and the camera. The reward is
+    (:meth:`advance`), whole episodes (:meth:`run_episode`) and the measurements; its
+    pictures are :mod:`~torch_pepper.envs.nao.camera`'s, the reward
     :mod:`torch_pepper.envs.nao.reward`'s.
 
     Args:
@@ -337,38 +338,6 @@ class NaoSim:
             obs = self.advance(el, a, keep=False)
             out.append((el.t, el.done, obs))
         return out
-
-    # -------------------------------------------------------------- rendering
-    def render(self, width: int = 320, height: int = 240, *, yaw: float = 35.0, pitch: float = -12.0,
-               distance: float = 0.85) -> np.ndarray:
-        """The current scene through pybullet's TinyRenderer, ``(height, width, 3)`` uint8."""
-        k = self._k()
-        tpos, _ = self.torso_pose()
-        target = [float(tpos[0]), float(tpos[1]), 0.25]
-        view = p.computeViewMatrixFromYawPitchRoll(target, distance, yaw, pitch, 0, 2, **k)
-        proj = p.computeProjectionMatrixFOV(50, width / height, 0.05, 5.0, **k)
-        img = p.getCameraImage(width, height, view, proj, renderer=p.ER_TINY_RENDERER, **k)
-        rgba = np.reshape(np.asarray(img[2], dtype=np.uint8), (height, width, 4))
-        return np.ascontiguousarray(rgba[:, :, :3])
-
-    def render_episode(self, actions: np.ndarray, width: int = 320, height: int = 240) -> np.ndarray:
-        """Image of the pose at the end of the episode of ``actions`` ``(T, 26)`` (or at its fall)."""
-        el = self.new_element()
-        for a in actions:
-            self.advance(el, a, keep=False)  # an element that fell is done: the later steps do nothing
-        img = self.render(width, height)
-        p.restoreState(self.stand_state, **self._k())
-        return img
-
-    def render_posture(self, offsets: np.ndarray, width: int = 320, height: int = 240) -> np.ndarray:
-        """Image of the kinematic posture ``stand + offsets`` (26,) on the settled torso pose (no physics)."""
-        k = self._k()
-        p.restoreState(self.stand_state, **k)
-        for jid, v in zip(self.joint_ids, self.targets_from_offsets(offsets)):
-            p.resetJointState(self.robot, jid, float(v), 0.0, **k)
-        img = self.render(width, height)
-        p.restoreState(self.stand_state, **k)
-        return img
 
     def close(self) -> None:
         """Disconnect the pybullet client (idempotent)."""
