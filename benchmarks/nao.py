@@ -13,10 +13,11 @@ processes, each running whole episodes. Every time is the best of ``--repeats`` 
 the ratios are taken between best times; the median is printed beside it.
 
 Physics-only time: pybullet's ``stepSimulation`` is wrapped with a timer in this process,
-so the in-process runs report the seconds spent inside the physics engine. Worker ``i`` of
-2 simulates the episodes ``i, i + 2, i + 4, ...``, so each share is also run in this
-process; the slower share's physics time is the floor of a 2-worker iteration on an ideal
-machine. Two processes do not run at twice the speed of one
+so the in-process runs report the seconds spent inside the physics engine. Each episode is
+also run alone in this process, and the pool's queue (each worker takes the next episode
+when it is free) is replayed on those physics times: the busier worker's total is the floor
+of a 2-worker iteration on an ideal machine (printed beside a fixed deal of the episodes,
+``i`` on worker ``i % 2``, and a perfect split). Two processes do not run at twice the speed of one
 on every host (shared cores, frequency limits), so the host's own speed-up of two
 CPU-bound Python processes over one is measured first and printed beside it.
 """
@@ -50,6 +51,15 @@ def host_speedup(n: int = 6_000_000) -> float:
         alone = min(pool.apply(_spin, (n,)) for _ in range(2))
         together = max(pool.map(_spin, [n, n]))
     return 2 * alone / together
+
+
+def queue_floor(costs: list[float], workers: int) -> float:
+    """The physics time of a call whose episodes (physics ``costs`` each, in order) go to
+    whichever of ``workers`` is free first, as :class:`NaoRolloutPool`'s queue hands them."""
+    free = [0.0] * workers
+    for c in costs:
+        free[free.index(min(free))] += c
+    return max(free)
 
 
 class PhysicsClock:
@@ -107,34 +117,35 @@ def main(argv=None) -> None:
     print(f"in-process : {t_in:6.2f} s/iteration, {phys:.2f} s of it physics ({phys / t_in:.0%}; median "
           f"{statistics.median(r[0] for r in runs):.2f} s; {fallen:.0%} of the last draw fell)")
     env.close()
-    shares = []
-    for worker in range(2):
-        part = NaoOneLegEnv([len(range(worker, args.rollouts, 2))], settings=settings)
-        shares.append(min(clock.measure(part.episode, th[worker::2])[1] for th in thetas))
-        part.close()
-    floor = max(shares)
-    print(f"physics of each 2-worker share: {', '.join(f'{s:.2f}' for s in shares)} s "
-          f"(floor of a 2-worker iteration {floor:.2f} s)")
+    # each episode alone (a one-robot env, as in a worker): the physics a worker pays for it
+    single = NaoOneLegEnv([1], settings=settings)
+    costs = [[clock.measure(single.episode, th[i:i + 1])[1] for i in range(args.rollouts)] for th in thetas]
+    single.close()
 
     best_of = {}
     for workers in (1, 2):
         with NaoRolloutPool(workers=workers, settings=settings) as pool:
             t0 = time.perf_counter()
-            pool.start(args.rollouts)
+            pool.start()
             t_start = time.perf_counter() - t0
             calls = [clock.measure(pool.episode, th) for th in thetas]  # the physics runs in the workers
             times, out = [c[0] for c in calls], calls[-1][2]
-            fastest = min(times)
             same = all(torch.equal(ref[k], out[k]) for k in ref.keys(True, True))
             t0 = time.perf_counter()
-            pool.episode(thetas[-1][:1])  # one mean policy: idle padded slots, no restart
+            pool.episode(thetas[-1][:1])  # one mean policy
             t_mean = time.perf_counter() - t0
-        best_of[workers] = fastest
-        print(f"{workers} worker(s): {fastest:6.2f} s/iteration  (median {statistics.median(times):.2f} s; "
+        best_of[workers] = min(range(len(times)), key=times.__getitem__), min(times)
+        print(f"{workers} worker(s): {min(times):6.2f} s/iteration  (median {statistics.median(times):.2f} s; "
               f"start-up {t_start:.1f} s; one mean-policy episode {t_mean:.2f} s; "
               f"bit-identical to in-process: {same})")
-    print(f"speed-up of 2 workers over 1: {best_of[1] / best_of[2]:.2f}x; 2 workers take "
-          f"{best_of[2] / floor:.2f}x the physics floor {floor:.2f} s and {best_of[2] / phys:.2f}x the "
+    j, t2 = best_of[2]
+    c = costs[j]
+    queue, deal, split = queue_floor(c, 2), max(sum(c[0::2]), sum(c[1::2])), sum(c) / 2
+    print(f"physics floor of a 2-worker iteration (the draw of the fastest 2-worker call): {queue:.2f} s "
+          f"with the pool's queue (a fixed deal, episode i on worker i % 2: {deal:.2f} s; a perfect split: "
+          f"{split:.2f} s)")
+    print(f"speed-up of 2 workers over 1: {best_of[1][1] / t2:.2f}x; 2 workers take "
+          f"{t2 / queue:.2f}x the physics floor {queue:.2f} s and {t2 / phys:.2f}x the "
           f"in-process physics time {phys:.2f} s")
     clock.close()
 

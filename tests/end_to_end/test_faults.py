@@ -217,7 +217,7 @@ def test_dead_worker_is_retried_then_reported(tmp_path, monkeypatch, capfd):
     def send(self, i, msg, doing):
         original_send(self, i, msg, doing)
         if len(calls) == 2 and msg[0] == "play" and i == 1:
-            kill(self, 1)  # just sent its two episodes: it dies while simulating them
+            kill(self, 1)  # just sent its first episode: it dies while simulating it
 
     def dying(self, theta):
         calls.append(1)
@@ -232,12 +232,12 @@ def test_dead_worker_is_retried_then_reported(tmp_path, monkeypatch, capfd):
     monkeypatch.setattr(NaoRolloutPool, "episode", dying)
     monkeypatch.setattr(PlayerPool, "_send", send)
     with pytest.raises(RuntimeError, match=r"NaoRolloutPool worker 1 \(pid \d+, exit code -9\) died while idle "
-                                           r"between calls \(found dead before standing by") as err:
+                                           r"between calls \(found dead before a call of 1 episode\)") as err:
         nao_task.run(cfg, tmp_path, progress=False, workers=2)
     assert len(calls) == 5 and f"pid {killed[-1]}," in str(err.value)
     warnings = [line for line in capfd.readouterr().err.splitlines() if line.startswith("warning: ")]
     assert len(warnings) == 2, warnings  # calls 2 and 4 were retried, call 5 was the last try
-    assert (f"NaoRolloutPool worker 1 (pid {killed[0]}, exit code -9) died while simulating episodes 1, 3 of 4"
+    assert (f"NaoRolloutPool worker 1 (pid {killed[0]}, exit code -9) died while simulating episode 1 of 4"
             in warnings[0]) and "fresh workers (1 retry left)" in warnings[0]
     assert f"worker 1 (pid {killed[1]}, exit code -9) died while idle" in warnings[1]
     res = json.loads((tmp_path / "results.json").read_text())

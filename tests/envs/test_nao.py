@@ -208,7 +208,7 @@ def test_worker_pool_bit_identical_settings_travel_and_dead_worker_named(env1, c
     workers (which share this process's stdout and stderr) print no pybullet banner."""
     settings = NaoSimSettings(reward_scale=0.02, step_seconds=0.3)
     torch.manual_seed(1)
-    theta = torch.randn(3, 26, 2) * 0.1  # 3 robots over 2 workers: one padded slot
+    theta = torch.randn(3, 26, 2) * 0.1  # 3 robots over 2 workers: one takes two
     single = NaoOneLegEnv([3], settings=settings).episode(theta)
     with NaoRolloutPool(workers=2, settings=settings) as pool:
         par = pool.episode(theta)
@@ -217,23 +217,25 @@ def test_worker_pool_bit_identical_settings_travel_and_dead_worker_named(env1, c
             assert torch.equal(single[key], par[key]), key
         pids = pool.worker_pids
         assert len(pids) == 2 and all(pid != os.getpid() for pid in pids)
-        # a smaller call (the mean policies' evaluation) reuses the workers: idle padded slots;
-        # equal to the episode alone in a fresh env bit for bit, to the same episode run after
-        # another one in the same client to ~1e-7 m, 1e-5 relative in the reward (pybullet keeps
-        # some solver state across restoreState)
+        # a smaller call (the mean policies' evaluation) reuses the workers. An episode run
+        # start to finish does not depend on what its client ran before (whichever worker
+        # takes it from the queue): the same batch in reverse order gives the same episodes.
+        # Only the actions of a batch of another size may differ, by float32 rounding of the
+        # batched features @ theta^T (~1e-8 rad), so a call of one equals one alone
         small = pool.episode(theta[1:2])
         assert pool.worker_pids == pids
         alone = NaoOneLegEnv([1], settings=settings).episode(theta[1:2])
+        reversed_order = NaoOneLegEnv([3], settings=settings).episode(theta.flip(0))
         for key in single.keys(True, True):
             assert torch.equal(alone[key], small[key]), key
-            torch.testing.assert_close(single[1:2][key], small[key], atol=1e-6, rtol=1e-4)
+            assert torch.equal(reversed_order[key].flip(0), single[key]), key
         # the settings did reach the workers: the default simulator gives another episode
         default = env1.episode(theta[1:2])
         assert not torch.equal(default["next", "reward"], small["next", "reward"])
         os.kill(pids[1], signal.SIGKILL)
         pool.worker_processes[1].join(5)
         with pytest.raises(RuntimeError, match=rf"NaoRolloutPool worker 1 \(pid {pids[1]}, exit code -9\) died while "
-                                               r"idle between calls \(found dead before simulating episode 1 of 3\)"):
+                                               r"idle between calls \(found dead before a call of 3 episodes\)"):
             pool.episode(theta)
         assert pool.worker_pids == []  # stopped; the next call starts fresh workers
     captured = capfd.readouterr()
@@ -298,11 +300,12 @@ def test_render_pose_and_grid(env1, tmp_path):
     assert os.path.getsize(path) > 1000
 
 
-def test_idle_slot_simulates_nothing(env1):
-    sim = env1.sim
-    el = sim.new_element()
-    obs = sim.advance(el, np.full(26, np.nan))
-    assert el.done and obs["reward"] == 0.0 and not obs["fallen"] and el.state_id is None
+def test_non_finite_actions_are_refused(env1):
+    theta = torch.zeros(1, 26, 2)
+    theta[0, 3, 1] = float("nan")
+    with pytest.raises(ValueError, match="movement step 1: the joint offsets are not all finite"):
+        env1.episode(theta)
+    assert env1.episode(torch.zeros(1, 26, 2))["next", "reward"][0, -1].item() > 0.5  # the env still works
 
 
 def test_sole_heights_routine(env1):

@@ -4,11 +4,19 @@
 A *player* is what a worker keeps between calls: ``build(m)`` (a picklable callable, run in
 the worker) returns one for ``m`` rows, e.g. a simulator of ``m`` robots, and
 ``player(payload)`` plays one call's share (its ``close()``, if it has one, runs when the
-worker rebuilds or stops). ``pool.play(payloads, m, doing)`` hands ``payloads[i]`` to worker
-``i``'s player of size ``m`` and returns their results in order: one message each way per
-worker and call, so a whole episode (or a whole pass of episodes) is one call, not one
-exchange per step. ``doing[i]`` says what worker ``i`` was doing, for the error or warning
-that names a worker that died.
+worker rebuilds or stops). Two ways to hand out the work, both returning the results in
+order:
+
+- ``pool.play(payloads, m, doing)`` hands ``payloads[i]`` to worker ``i``'s player of size
+  ``m``: one message each way per worker and call (a whole pass of a vector env's episodes,
+  whose rows must stay together, is one call, not one exchange per step);
+- ``pool.play_each(items, m, doing, call)`` is a queue: each worker takes the next item as
+  soon as it has played its last, so items of uneven cost (episodes that end at a fall)
+  keep every worker busy until the queue is empty. Which worker plays an item depends on
+  timing, so a player must give an item's result independently of what it played before.
+
+``doing[i]`` says what worker (or item) ``i`` was doing, for the error or warning that names
+a worker that died.
 
 Why not torchrl's ``ParallelEnv`` or its Ray collector: those exchange a TensorDict with every
 worker at every step (or stream a policy's steps to the driver), where these tasks' workers
@@ -179,6 +187,34 @@ class PlayerPool:
             self._send(i, ("play", payloads[i]), doing[i])
         return [self._receive(i, doing[i]) for i in range(self.workers)]
 
+    def play_each(self, items: list, m: int, doing: list[str], call: str) -> list:
+        """``[player(item) for item in items]``, the players of size ``m``, as a queue: each
+        worker takes the next item when it returns its last. ``doing[j]`` describes item
+        ``j``, ``call`` the whole call (for a worker found dead before it got an item)."""
+        self.start(m)
+        for w in range(self.workers):  # a worker that died idle is named now, not when it gets work
+            if not self._procs[w].is_alive():
+                raise self._failure(w, f"idle between calls (found dead before {call})")
+        results: list = [None] * len(items)
+        busy: dict[int, int] = {}  # worker -> the item it is playing
+        queue = iter(range(len(items)))
+
+        def hand(w: int) -> None:
+            j = next(queue, None)
+            if j is not None:
+                self._send(w, ("play", items[j]), doing[j])
+                busy[w] = j
+
+        for w in range(self.workers):
+            hand(w)
+        while busy:
+            ready = set(wait([x for w in busy for x in (self._conns[w], self._procs[w].sentinel)]))
+            for w in [w for w in busy if self._conns[w] in ready or self._procs[w].sentinel in ready]:
+                j = busy.pop(w)
+                results[j] = self._receive(w, doing[j])
+                hand(w)
+        return results
+
     def _abandon(self) -> None:
         procs, conns = self._procs, self._conns
         self._procs, self._conns, self.size = [], [], None
@@ -286,6 +322,42 @@ class RayPlayerPool:
                 self._actors[i] = self._actor()
                 calls[i] = self._actors[i].play.remote(m, payloads[i])
         return [results[i] for i in range(self.workers)]
+
+    def play_each(self, items: list, m: int, doing: list[str], call: str) -> list:
+        """:meth:`PlayerPool.play_each` on the actors: each takes the next item when it
+        returns its last; a dead actor's item is played again by a fresh actor, with one
+        warning. ``call`` is not needed here (a dead idle actor is replaced when it gets work)."""
+        import ray
+
+        self.start(m)
+        results: list = [None] * len(items)
+        pending: dict = {}  # object ref -> (actor, item)
+        queue = iter(range(len(items)))
+
+        def hand(a: int, j: int | None) -> None:
+            if j is not None:
+                pending[self._actors[a].play.remote(m, items[j])] = (a, j)
+
+        for a in range(self.workers):
+            hand(a, next(queue, None))
+        lost = 0
+        while pending:
+            [ref], _ = ray.wait(list(pending), num_returns=1)
+            a, j = pending.pop(ref)
+            try:
+                results[j] = ray.get(ref)
+            except ray.exceptions.RayActorError as exc:
+                lost += 1
+                if lost > self.retries:
+                    raise RuntimeError(f"{self.label} actor {a} died {lost} times in one call, last while "
+                                       f"{doing[j]}") from exc
+                warnings.warn(f"{self.label} actor {a} died while {doing[j]}; a fresh actor runs it again",
+                              RuntimeWarning, stacklevel=3)
+                self._actors[a] = self._actor()
+                hand(a, j)
+                continue
+            hand(a, next(queue, None))
+        return results
 
     def kill_actor(self, i: int) -> None:
         """End actor ``i`` at once, as a lost node would (for tests and drills)."""

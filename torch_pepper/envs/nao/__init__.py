@@ -76,8 +76,7 @@ elites differ in the head term (upright, not crouched) and in not falling.
 Success (:func:`succeeded`, the task's one rule): the left sole at least 3 cm up at the end
 of the hold, held at least 1 s, no fall.
 
-An all-NaN action row marks an idle slot (the padding of :class:`NaoRolloutPool`): nothing
-is simulated, the element is done at once with reward 0.
+Actions that are not all finite are refused with a ``ValueError`` (never sent to the motors).
 
 Batches: ``batch_size = [*B]`` (e.g. ``[H]`` or ``[trials, H]``) of independent robots,
 simulated one after another in the env's own pybullet client (each element's state is a

@@ -1,8 +1,9 @@
 """NaoRolloutPool: whole NAO episodes spread over worker processes that the pool owns.
 
 The workers are a :class:`~torch_pepper.envs.player_pool.PlayerPool` (there: why not torchrl's
-``ParallelEnv``): each worker owns one :class:`~torch_pepper.envs.nao.NaoOneLegEnv` and runs
-whole episodes with its ``episode_from_actions``, one message each way per call.
+``ParallelEnv``): each worker owns a one-robot :class:`~torch_pepper.envs.nao.NaoOneLegEnv` and
+runs whole episodes with its ``episode_from_actions``, one episode per message, taken from a
+queue.
 """
 
 from __future__ import annotations
@@ -45,42 +46,25 @@ def _check_settings(settings: NaoSimSettings | None) -> NaoSimSettings:
     return settings
 
 
-def _task_of(worker: int, workers: int, n: int) -> str:
-    """What worker ``worker`` of ``workers`` (episodes ``worker, worker + workers, ...`` of ``n``)
-    is doing, for error messages."""
-    mine = range(worker, n, workers)
-    if not mine:
-        return f"standing by (no episode of its own) in a call of {n} episode{'s' * (n != 1)}"
-    if len(mine) == 1:
-        return f"simulating episode {mine[0]} of {n}"
-    if len(mine) <= 3:
-        return f"simulating episodes {', '.join(map(str, mine))} of {n}"
-    return f"simulating episodes {mine[0]}, {mine[1]}, ..., {mine[-1]} of {n}"
-
-
 class NaoRolloutPool:
     """Spread :meth:`NaoOneLegEnv.episode` over ``workers`` processes; bit-identical results.
 
-    Each worker process owns one :class:`~torch_pepper.envs.nao.NaoOneLegEnv` of batch
-    ``[m]`` (``m = ceil(N / workers)`` for the largest ``N`` episodes asked for so far) with
-    its own pybullet client. Episode ``i`` of a call runs on worker ``i % workers`` (the
-    episodes are dealt out in turn, so every worker gets its share of each trial's
-    rollouts, and trials that fall early or late load the workers alike); spare slots get all-NaN actions, which the env treats as
-    idle (nothing simulated), so a smaller call (the mean policies between iterations)
-    reuses the workers. When ``m`` grows, every worker builds a fresh env (a fresh pybullet
-    client). The actions come from :func:`~torch_pepper.envs.nao.actions_from_theta` as in
-    :meth:`NaoOneLegEnv.episode`, and every robot starts from the same saved standing
-    state, so the result is bit-identical to the single-process ``episode`` of the same
-    batch. (An episode's result can depend at the 1e-7 level -- ~1e-5 relative in the
-    exponential reward -- on which episode the same pybullet client simulated just before
-    it: ``restoreState`` keeps some solver state. A small call, whose episodes run alone in
-    their workers, equals each episode run alone in a fresh env bit for bit.)
+    Each worker process owns one :class:`~torch_pepper.envs.nao.NaoOneLegEnv` of one robot
+    with its own pybullet client, kept between calls. The episodes of a call form a queue:
+    each worker takes the next episode as soon as it has finished its last, so episodes that
+    end early (a fall) do not leave a worker idle while another still has a share to run
+    (:meth:`PlayerPool.play_each`). Every episode starts from the same saved standing state
+    and its actions come from :func:`~torch_pepper.envs.nao.actions_from_theta` as in
+    :meth:`NaoOneLegEnv.episode`; an episode simulated start to finish does not depend on
+    what its client simulated before (``episode_from_actions``; tested), so the result is
+    bit-identical to the single-process ``episode`` of the same batch, whichever worker
+    played which episode.
 
     A worker that dies (killed, crashed) or raises makes :meth:`episode` raise a
     ``RuntimeError`` that names it and what it was doing (``"NaoRolloutPool worker 1 (pid
-    1234, exit code -9) died while simulating episodes 1, 3, ..., 19 of 20; ..."``, counted from 0); the pool then
-    stops all its workers and the next :meth:`episode` call starts fresh ones, so a caller
-    may catch the error and retry, or stop and save.
+    1234, exit code -9) died while simulating episode 7 of 20; ..."``, counted from 0); the
+    pool then stops all its workers and the next :meth:`episode` call starts fresh ones, so a
+    caller may catch the error and retry, or stop and save.
 
     Args:
         workers: number of worker processes.
@@ -105,9 +89,10 @@ class NaoRolloutPool:
     def worker_pids(self) -> list[int]:
         return self.players.worker_pids
 
-    def start(self, rollouts: int) -> None:
-        """Start the workers for episodes of ``rollouts`` robots (done lazily otherwise)."""
-        self.players.start(max(math.ceil(rollouts / self.workers), self.players.size or 0))
+    def start(self, rollouts: int | None = None) -> None:
+        """Start the workers (done lazily otherwise; each simulates one episode at a time,
+        so ``rollouts`` does not matter)."""
+        self.players.start(1)
 
     # ---------------------------------------------------------------- episodes
     def episode(self, theta: torch.Tensor) -> TensorDict:
@@ -118,20 +103,10 @@ class NaoRolloutPool:
         theta = torch.as_tensor(theta)
         batch = tuple(theta.shape[:-2])
         n = int(math.prod(batch))
-        c = math.ceil(n / self.workers)  # active slots per worker
-        # keep the workers of the largest batch so far: smaller calls (the mean policy's
-        # evaluation between iterations) fill the spare slots with idle all-NaN actions,
-        # which simulate nothing, instead of rebuilding the workers' envs at another size
-        m = max(c, self.players.size or 0)
-        actions = actions_from_theta(theta).to(torch.float32).reshape(n, NUM_STEPS, -1)
-        padded = torch.full((self.workers, m, NUM_STEPS, actions.shape[-1]), float("nan"))
-        i = torch.arange(n)
-        worker, slot = i % self.workers, i // self.workers
-        padded[worker, slot] = actions
-        doing = [_task_of(w, self.workers, n) for w in range(self.workers)]
-        parts = self.players.play(list(padded), m, doing)
-        out = torch.stack(parts, dim=0)[worker, slot]  # [n, T]
-        out = out.reshape(*batch, NUM_STEPS)
+        actions = actions_from_theta(theta).to(torch.float32).reshape(n, 1, NUM_STEPS, -1)
+        doing = [f"simulating episode {i} of {n}" for i in range(n)]
+        parts = self.players.play_each(list(actions), 1, doing, f"a call of {n} episode{'s' * (n != 1)}")
+        out = torch.cat(parts, dim=0).reshape(*batch, NUM_STEPS)
         out.names = [None] * len(batch) + ["time"]
         out.set(("exploration", "theta"), expand_theta(theta))
         return out

@@ -1,10 +1,10 @@
 """NaoRayPool: :class:`~torch_pepper.envs.nao.NaoRolloutPool`'s episodes on Ray actors, one
 simulator each, kept alive between calls.
 
-The episodes are laid out over the actors exactly as over the local pool's processes
-(episode ``i`` on actor ``i % workers``), so a run with as many actors as local workers gives
-the same episodes. An actor that dies (its process or its node) is replaced by a fresh one,
-which runs the dead one's episodes of that call again, with one warning naming it; the other
+The actors take the episodes from one queue, as the local pool's processes do, and an
+episode's result does not depend on which simulator ran it, so any number of actors gives the
+local pool's episodes bit for bit. An actor that dies (its process or its node) is replaced by
+a fresh one, which runs the dead one's episode again, with one warning naming it; the other
 actors' episodes are kept (:class:`~torch_pepper.envs.player_pool.RayPlayerPool`).
 
 Why actors and not torchrl's ``RayCollector``: a NAO episode is five movement steps and a

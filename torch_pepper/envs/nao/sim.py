@@ -283,8 +283,8 @@ class NaoSim:
         """Simulate movement step ``el.t`` of one batch element towards ``posture + offsets`` (26,).
 
         Returns the step's observation dict (reward, heights, flags, held_seconds); an
-        element that is already done gets its last observation back with reward 0, and an
-        all-NaN ``offsets`` (an idle slot) simulates nothing and is done at once.
+        element that is already done gets its last observation back with reward 0. Offsets
+        that are not all finite raise a ``ValueError`` (a NaN target would reach the motors).
 
         ``keep=False``: the element's next step follows at once in this client (one whole
         episode after another, :meth:`run_episode`), so no state is saved for it between
@@ -293,9 +293,9 @@ class NaoSim:
         if el.done:
             return dict(el.obs, reward=0.0)
         offsets = np.asarray(offsets, dtype=np.float64)
-        if np.isnan(offsets).all():  # an idle (padding) slot of NaoRolloutPool: simulate nothing
-            el.done = True
-            return dict(el.obs, reward=0.0)
+        if not np.isfinite(offsets).all():
+            raise ValueError(f"NAO movement step {el.t}: the joint offsets are not all finite ({offsets.tolist()}); "
+                             "check the policy's parameters (a NaN or infinite theta)")
         s, k = self.settings, self._k()
         if el.state_id is not None:
             p.restoreState(el.state_id, **k)
