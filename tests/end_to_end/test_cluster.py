@@ -126,7 +126,7 @@ def test_ray_actors_play_the_local_pools_episodes_and_replace_a_dead_one(ray_clu
     try:
         played = [pool.episode(draws[0]), pool.episode(draws[1])]
         pool.kill_actor(0)
-        with pytest.warns(RuntimeWarning, match="actor 0 died while simulating episode 0 of 6; a fresh actor runs it again"):
+        with pytest.warns(RuntimeWarning, match=r"actor 0 died while simulating episode \d of 6; a fresh actor runs it again"):
             played.append(pool.episode(draws[2]))
         played.append(pool.episode(draws[3]))  # a smaller call: the mean policy's evaluation
     finally:

@@ -270,7 +270,7 @@ class RayPlayerPool:
 
     An actor that dies (its process or its node) is replaced by a fresh one, which plays the
     dead one's payload of that call again, with one warning naming it (``"<label> actor 0
-    died while <doing[0]>; a fresh actor runs them again"``); the other actors' results are
+    died while <doing[0]>; a fresh actor runs it again"``); the other actors' results are
     kept. More than ``retries`` deaths in one call raise a ``RuntimeError``.
     """
 
@@ -301,45 +301,33 @@ class RayPlayerPool:
         self.size = m
 
     def play(self, payloads: list, m: int, doing: list[str]) -> list:
-        import ray
-
-        self.start(m)
-        calls = {i: self._actors[i].play.remote(m, payloads[i]) for i in range(self.workers)}
-        results: dict[int, Any] = {}
-        lost = 0
-        while calls:
-            i, ref = next(iter(calls.items()))
-            try:
-                results[i] = ray.get(ref)
-                del calls[i]
-            except ray.exceptions.RayActorError as exc:
-                lost += 1
-                if lost > self.retries:
-                    raise RuntimeError(f"{self.label} actor {i} died {lost} times in one call, last while "
-                                       f"{doing[i]}") from exc
-                warnings.warn(f"{self.label} actor {i} died while {doing[i]}; a fresh actor runs them again",
-                              RuntimeWarning, stacklevel=3)
-                self._actors[i] = self._actor()
-                calls[i] = self._actors[i].play.remote(m, payloads[i])
-        return [results[i] for i in range(self.workers)]
+        """:meth:`PlayerPool.play` on the actors: actor ``i`` plays ``payloads[i]``."""
+        mine = [iter([i]) for i in range(self.workers)]
+        return self._serve(payloads, m, doing, lambda a: next(mine[a], None))
 
     def play_each(self, items: list, m: int, doing: list[str], call: str) -> list:
         """:meth:`PlayerPool.play_each` on the actors: each takes the next item when it
-        returns its last; a dead actor's item is played again by a fresh actor, with one
-        warning. ``call`` is not needed here (a dead idle actor is replaced when it gets work)."""
+        returns its last. ``call`` is not needed here (a dead idle actor is replaced when it
+        gets work)."""
+        queue = iter(range(len(items)))
+        return self._serve(items, m, doing, lambda a: next(queue, None))
+
+    def _serve(self, items: list, m: int, doing: list[str], take: Callable[[int], int | None]) -> list:
+        """``items`` played on the actors: a free actor ``a`` plays item ``take(a)`` (None:
+        nothing more for it). A dead actor is replaced and its item played again by the fresh
+        one, with one warning; more than ``retries`` deaths raise a ``RuntimeError``."""
         import ray
 
         self.start(m)
         results: list = [None] * len(items)
         pending: dict = {}  # object ref -> (actor, item)
-        queue = iter(range(len(items)))
 
         def hand(a: int, j: int | None) -> None:
             if j is not None:
                 pending[self._actors[a].play.remote(m, items[j])] = (a, j)
 
         for a in range(self.workers):
-            hand(a, next(queue, None))
+            hand(a, take(a))
         lost = 0
         while pending:
             [ref], _ = ray.wait(list(pending), num_returns=1)
@@ -352,11 +340,11 @@ class RayPlayerPool:
                     raise RuntimeError(f"{self.label} actor {a} died {lost} times in one call, last while "
                                        f"{doing[j]}") from exc
                 warnings.warn(f"{self.label} actor {a} died while {doing[j]}; a fresh actor runs it again",
-                              RuntimeWarning, stacklevel=3)
+                              RuntimeWarning, stacklevel=4)
                 self._actors[a] = self._actor()
                 hand(a, j)
                 continue
-            hand(a, next(queue, None))
+            hand(a, take(a))
         return results
 
     def kill_actor(self, i: int) -> None:
