@@ -108,17 +108,13 @@ def _curve_table(name: str, algos=None, seconds: bool = False) -> str:
     return _table(header, rows)
 
 
-def _arm_15(algo: str) -> dict:
-    return load("arm_all")["algorithms"][algo]
+ARM_RUNS = {"5": "arm_all_5", "15": "arm_all", "60": "arm_all_60"}
+"""The every-algorithm arm run (30 trials, 200 iterations) from s0 = 5, 15 and 60 deg^2."""
 
 
 def _variance_mean(algo: str, s0: str, iteration: int) -> float:
     """The arm's mean return of ``algo`` at ``iteration`` from s0 = 5, 15 or 60 deg^2."""
-    if s0 == "15":
-        return _at(_arm_15(algo), "return_mean", iteration)
-    if algo == "pepper-adaptive":
-        return _at(load(f"arm_adaptive_{s0}")["algorithms"][algo], "return_mean", iteration)
-    return load("arm_earlier")["variances_1dp"][s0][algo][(19, 50, 100, 200).index(iteration)]
+    return _at(load(ARM_RUNS[s0])["algorithms"][algo], "return_mean", iteration)
 
 
 def t_arm_variances() -> str:
@@ -137,23 +133,17 @@ def t_arm_variances() -> str:
 
 
 def t_arm_adaptive() -> str:
-    earlier = load("arm_earlier")["adaptive_2dp"]
     rows = []
     for s0 in ("5", "15", "60"):
         for a in ["pepper-adaptive"] + [x for x in THESIS if x != "pepper-isotropic"]:
-            if s0 == "15":
-                vals = [_at(_arm_15(a), "return_mean", i) for i in (19, 50, 100, 200)]
-            elif a == "pepper-adaptive":
-                e = load(f"arm_adaptive_{s0}")["algorithms"][a]
-                vals = [_at(e, "return_mean", i) for i in (19, 50, 100, 200)]
-            else:
-                vals = earlier[s0][a]
+            vals = [_variance_mean(a, s0, i) for i in (19, 50, 100, 200)]
             rows.append([s0, f"**{a}**" if a == "pepper-adaptive" else a] + [f"{v:.2f}" for v in vals])
     return _table(["s0 (deg^2)", "algorithm", "it. 19", "it. 50", "it. 100", "it. 200"], rows)
 
 
-def _recorded(name: str, key: str) -> str:
-    r = load(name)[key]
+def _stored(name: str, key: str | None = None) -> str:
+    """A table kept as ``header`` and ``rows`` in a result file (or in its part ``key``)."""
+    r = load(name) if key is None else load(name)[key]
     return _table(r["header"], r["rows"])
 
 
@@ -177,22 +167,57 @@ IP_ALGOS = [("pepper", "ip_pepper"), ("pepper-adaptive", "ip_pepper-adaptive"),
 def _ip_cell(e: dict) -> str:
     fin = e["final"]["return"]
     solved = sum(x >= 1000 for x in fin)
-    first = next((i for i, m in zip(e["checkpoints"], e["return_mean"]) if m >= 1000), None)
+    first = _first_at(e, 1000)
     tail = f"all from iteration {first} on" if first is not None and solved == len(fin) else \
         f"mean {statistics.fmean(fin):.0f}"
     return f"{solved} of {len(fin)} ({tail})"
 
 
 def t_ip() -> str:
-    earlier = load("ip_earlier")["rows"]
     rows = []
     for label, name in IP_ALGOS:
-        if (RESULTS / f"{name}.json").exists():
-            e = next(iter(load(name)["algorithms"].values()))
-            rows.append([f"`{label}`", _ip_cell(e), f"{e['seconds'] / 60:.1f} min", "at 8fdcb45"])
-        else:
-            rows.append([f"`{label}`"] + earlier[label])
+        r = load(name)
+        e = next(iter(r["algorithms"].values()))
+        rows.append([f"`{label}`", _ip_cell(e), f"{e['seconds'] / 60:.1f} min", f"at {r['commit']}"])
     return _table(["algorithm", "trials at 1000 after 20 iterations", "wall time", "measured"], rows)
+
+
+def _first_at(e: dict, level: float) -> int | None:
+    """The first iteration whose mean return is at least ``level`` (None: never)."""
+    return next((i for i, m in zip(e["checkpoints"], e["return_mean"]) if m >= level), None)
+
+
+def _gym_runs(prefix: str, algos: list[str], summary) -> str:
+    """One row per run ``docs/results/<prefix>_<algo>.json``: its ``summary(entry, rollouts)``
+    and its wall time."""
+    rows = []
+    for a in algos:
+        r = load(f"{prefix}_{a}")
+        e = r["algorithms"][a]
+        rows.append([f"`{a}`", summary(e, r["config"]["rollouts"]), f"{e['seconds'] / 60:.1f} min"])
+    return _table(["algorithm", "result", "wall time"], rows)
+
+
+def _reacher(e: dict, rollouts: int) -> str:
+    best = max(range(len(e["return_mean"])), key=e["return_mean"].__getitem__)
+    fin = e["final"]["return"]
+    return (f"best {e['return_mean'][best]:.1f} (iteration {e['checkpoints'][best]}), final "
+            f"{statistics.fmean(fin):.1f} +- {statistics.stdev(fin):.1f}; the initial mean policy gives "
+            f"{e['return_mean'][0]:.1f}")
+
+
+def _halfcheetah(e: dict, rollouts: int) -> str:
+    reached = []
+    for level in (1000, 3000):
+        i = _first_at(e, level)
+        reached.append(f"{level} after {i * rollouts} episodes" if i is not None else f"never {level}")
+    fin = e["final"]["return"]
+    return (f"{', '.join(reached)}; final {statistics.fmean(fin):.0f} +- {statistics.stdev(fin):.0f} "
+            f"({', '.join(f'{x:.0f}' for x in fin)}), last 10 iterations {statistics.fmean(e['return_mean'][-10:]):.0f}")
+
+
+REACHER = ["pepper-adaptive", "pepper", "cmaes", "ars"]
+HALFCHEETAH = ["pepper-adaptive", "pepper", "cmaes"]
 
 
 def t_nao_adaptive() -> str:
@@ -203,6 +228,36 @@ def t_nao_adaptive() -> str:
         rows.append([str(seed), " / ".join(str(s[str(i)]) for i in range(1, 6)),
                      f"{round(e['fallen_mean'][5] * len(e['final']['return']))}", f"{e['seconds']:.0f}"])
     return _table(["seed", "successes after 1 / 2 / 3 / 4 / 5", "mean policies fallen at 5", "seconds"], rows)
+
+
+NAO_THIRTY_ITS = (1, 2, 3, 4, 5, 10, 15, 20, 25, 30)
+
+
+def _nao_thirty_row(algo: str, seed: int, e: dict) -> list[str]:
+    n = len(e["final"]["success"])
+    counts = [str(round(_at(e, "success_mean", i) * n)) for i in NAO_THIRTY_ITS]
+    counts[-1] = f"**{counts[-1]}**"
+    fallen = [f for i, f in zip(e["checkpoints"], e["fallen_mean"]) if i >= 1]
+    heights = [100 * h for h, ok in zip(e["final"]["left_foot_height"], e["final"]["success"]) if ok]
+    span = f"{min(heights):.1f}-{max(heights):.1f}" if heights else "-"
+    return [algo, str(seed), " / ".join(counts), f"{sum(f > 0 for f in fallen)} ({round(max(fallen) * n)})", span]
+
+
+def t_nao_thirty() -> str:
+    """The 30-iteration NAO runs: from their result files where kept (``nao_thirty_sS.json``),
+    the others as recorded."""
+    recorded = load("nao_earlier")["thirty"]
+    rows = []
+    for algo in ("pepper-adaptive", "pepper"):
+        for seed in (0, 1):
+            kept = RESULTS / f"nao_thirty_s{seed}.json"
+            r = load(kept.stem) if kept.exists() else {"algorithms": {}}
+            if algo in r["algorithms"]:
+                rows.append(_nao_thirty_row(algo, seed, r["algorithms"][algo]) + [f"at {r['commit']}"])
+            else:
+                old = next(row for row in recorded["rows"] if row[:2] == [algo, str(seed)])
+                rows.append(old + ["recorded" + (", before its step-size adaptation" if algo == "pepper-adaptive" else "")])
+    return _table(recorded["header"] + ["run"], rows)
 
 
 def t_nao_peers() -> str:
@@ -218,18 +273,18 @@ def t_nao_peers() -> str:
 
 TABLES = {
     "nao-peers": t_nao_peers,
-    "nao-thirty": lambda: _recorded("nao_earlier", "thirty"),
-    "nao-variants": lambda: _recorded("nao_earlier", "variants"),
+    "nao-thirty": t_nao_thirty,
+    "nao-variants": lambda: _stored("nao_earlier", "variants"),
     "arm": lambda: _curve_table("arm", THESIS),
     "arm-all": lambda: _curve_table("arm_all", seconds=True),
     "arm-variances": t_arm_variances,
     "arm-adaptive": t_arm_adaptive,
-    "credit-ablation": lambda: _recorded("arm_earlier", "credit_ablation"),
+    "credit-ablation": lambda: _stored("arm_credit_ablation"),
     "bukin": t_bukin,
     "ip": t_ip,
-    "reacher": lambda: _recorded("gym_earlier", "reacher"),
-    "halfcheetah": lambda: _recorded("gym_earlier", "halfcheetah"),
-    "reacher-eval": lambda: _recorded("gym_earlier", "reacher_eval"),
+    "reacher": lambda: _gym_runs("reacher", REACHER, _reacher),
+    "halfcheetah": lambda: _gym_runs("hc", HALFCHEETAH, _halfcheetah),
+    "reacher-eval": lambda: _stored("reacher_eval"),
     "nao-adaptive": t_nao_adaptive,
 }
 
@@ -250,7 +305,7 @@ def _bukin_value(algo: str, what: str) -> str:
 
 def _adaptive_std_range(it: int) -> str:
     """The range over s0 = 5, 15, 60 deg^2 of pepper-adaptive's std over trials at ``it``."""
-    entries = [load("arm_adaptive_5"), load("arm_all"), load("arm_adaptive_60")]
+    entries = [load(name) for name in ARM_RUNS.values()]
     vals = sorted(_at(r["algorithms"]["pepper-adaptive"], "return_std", it) for r in entries)
     return f"{vals[0]:.1f}-{vals[-1]:.1f}"
 

@@ -59,6 +59,12 @@ def test_success_counts_and_their_figure(tmp_path):
     runs = [{"config": {"seed": s, "trials": 10, "rollouts": 20},
              "algorithms": {"pepper": {"successes": nao_task.success_counts(entry, 10)}}} for s in (0, 1)]
     assert plot_successes(runs, tmp_path / "s.png").stat().st_size > 5_000
+    # a run stopped before it wrote "successes" (interrupted) is counted from its success_mean;
+    # one with neither has nothing to draw
+    stopped = [{"config": {"seed": 2, "trials": 10, "rollouts": 20}, "algorithms": {"pepper": dict(entry)}}]
+    assert plot_successes(stopped, tmp_path / "v.png").stat().st_size > 5_000
+    with pytest.raises(ValueError, match="none of these runs has per-iteration success counts"):
+        plot_successes([{"config": stopped[0]["config"], "algorithms": {"pepper": {}}}], tmp_path / "w.png")
     with pytest.raises(ValueError, match="at least one run"):
         plot_successes([], tmp_path / "t.png")
     with pytest.raises(ValueError, match="none of these runs has per-iteration success counts"):

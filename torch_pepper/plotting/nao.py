@@ -13,7 +13,7 @@ from pathlib import Path
 from .curves import COLORS, DASHED, pyplot, save_figure
 
 __all__ = ["FIGURE_TRIALS", "FIRST_ITERATIONS", "GRID_ITERATIONS", "plot_pose_figures", "plot_successes",
-           "pose_title", "save_pose_grid", "wilson_interval"]
+           "pose_title", "save_pose_grid", "success_counts", "wilson_interval"]
 
 #: Fig. 4.8's iterations.
 GRID_ITERATIONS = (1, 5, 10, 15)
@@ -116,11 +116,18 @@ def wilson_interval(successes, n: int, z: float = 1.96):
     return np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, 0.0, 1.0)
 
 
+def success_counts(entry: Mapping, trials: int) -> dict[str, int]:
+    """How many of ``trials`` trials' mean policies succeed after each iteration (``"0"`` =
+    before any update), from a results entry's per-iteration ``success_mean``."""
+    return {str(i): round(share * trials) for i, share in enumerate(entry.get("success_mean", []))}
+
+
 def plot_successes(runs: Sequence[Mapping], path, *, algos: Sequence[str] | None = None,
                    mark: int | None = 5) -> Path:
     """The share of trials whose mean policy succeeds after each iteration, per algorithm:
     the share over every trial of ``runs`` (the ``results.json`` dicts of ``torch-pepper nao``
-    runs, e.g. one per seed, each entry with ``"successes"``) as a line, its 95 % Wilson
+    runs, e.g. one per seed: each entry's ``"successes"``, or where a run stopped before
+    writing them its :func:`success_counts`) as a line, its 95 % Wilson
     interval (:func:`wilson_interval`) as the band; below it, where the entries have
     ``fallen_mean``, the share of mean policies that fell. ``mark``: a dotted line at that
     iteration (the thesis's first policy, learned within 5). Written atomically; returns ``path``.
@@ -136,10 +143,12 @@ def plot_successes(runs: Sequence[Mapping], path, *, algos: Sequence[str] | None
     seeds = sorted({r["config"].get("seed") for r in runs})
     drawn = 0
     for name in names:
-        have = [r for r in runs if r["algorithms"].get(name, {}).get("successes")]
+        counted = [(r, r["algorithms"].get(name, {}).get("successes")
+                    or success_counts(r["algorithms"].get(name, {}), r["config"]["trials"])) for r in runs]
+        have = [r for r, c in counted if c]
         if not have:
             continue
-        per_run = [{int(i): c for i, c in r["algorithms"][name]["successes"].items()} for r in have]
+        per_run = [{int(i): n for i, n in c.items()} for _, c in counted if c]
         its = sorted(set.intersection(*(set(h) for h in per_run)))  # the iterations every run recorded
         counts = np.array([sum(h[i] for h in per_run) for i in its], dtype=np.float64)
         n = sum(r["config"]["trials"] for r in have)
@@ -156,7 +165,8 @@ def plot_successes(runs: Sequence[Mapping], path, *, algos: Sequence[str] | None
         drawn += 1
     if not drawn:
         plt.close(fig)
-        raise ValueError("none of these runs has per-iteration success counts (\"successes\" in results.json) "
+        raise ValueError("none of these runs has per-iteration success counts (\"successes\" or \"success_mean\" in "
+                         "results.json) "
                          "for the algorithms asked for")
     if mark is not None:
         for a in (ax, low_ax):

@@ -40,7 +40,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ..envs.nao import JOINT_NAMES, NUM_FEATURES, NaoOneLegEnv, NaoRolloutPool, NaoSimSettings, succeeded
-from ..plotting.nao import FIRST_ITERATIONS, GRID_ITERATIONS, plot_pose_figures, plot_successes
+from ..plotting.nao import FIRST_ITERATIONS, GRID_ITERATIONS, plot_pose_figures, plot_successes, success_counts
 from ..experiment import IterationHook, Task, run_task
 from ..experiment.storage import atomic_write_json
 
@@ -188,12 +188,6 @@ def make_task(workers: int = 2, *, settings: NaoSimSettings | None = None, on_it
     (Ray actors of ``cluster``, if given)."""
     return Task(name="nao", env=NaoEpisodes(workers, settings=settings, cluster=cluster), action_dim=len(JOINT_NAMES),
                 feature_dim=NUM_FEATURES, metrics=metrics, on_iteration=on_iteration)
-
-
-def success_counts(entry: dict, trials: int) -> dict[str, int]:
-    """How many of ``trials`` trials' mean policies succeed after each iteration (``"0"`` =
-    before any update), from a results entry's per-iteration ``success_mean``."""
-    return {str(i): round(share * trials) for i, share in enumerate(entry.get("success_mean", []))}
 
 
 def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, workers: int = 2,
