@@ -69,9 +69,10 @@ def halfcheetah(rollouts: int, repeats: int, trials: int):
 
     from torch_pepper.envs import GymFactory
     from torch_pepper.envs.feature_transforms import feature_transform
-    from torch_pepper.envs.player_pool import PlayerPool, RayPlayerPool
+    from torch_pepper.envs.player_pool import PlayerPool
+    from torch_pepper.envs.ray_player_pool import RayPlayerPool
     from torch_pepper.envs.env_episodes import EnvEpisodes
-    from torch_pepper.envs.rollouts import FeaturedEnvPlayers
+    from torch_pepper.envs.building import FeaturedEnvPlayers
 
     T, transform = 1000, dict(max_steps=None, num_features=None, observation_keys=None)
     players = FeaturedEnvPlayers(GymFactory("HalfCheetah-v5"), "observation", transform, T)

@@ -1,21 +1,23 @@
 """The envs of :func:`torch_pepper.train`, built from the user's ``make_env``, and what is read
 off them before a run: the episode length (the env's own time limit, or a probe episode's),
-the env's name, and the initial exploration that fits its action range."""
+the env's name, and the initial exploration that fits its action range; and the players of
+its worker pools (:class:`FeaturedEnvPlayers`)."""
 
 from __future__ import annotations
 
 import inspect
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
-from torchrl.envs import EnvBase, SerialEnv, StepCounter
+from torchrl.envs import EnvBase, SerialEnv, StepCounter, TransformedEnv
 
-from .feature_transforms import ObservationFeatures, TimeFeatures, find_transform
-from .rollouts import EnvSetupError, innermost
+from .feature_transforms import ObservationFeatures, TimeFeatures, feature_transform, find_transform
+from .rollouts import EnvSetupError, PassPlayer, innermost
 
-__all__ = ["ACTION_SPREAD", "PROBE_STEPS", "build_envs", "default_init_variance", "env_name", "episode_length",
+__all__ = ["ACTION_SPREAD", "PROBE_STEPS", "FeaturedEnvPlayers", "build_envs", "default_init_variance", "env_name", "episode_length",
            "make_checked", "mean_square_norm", "probe_length", "takes_num_envs"]
 
 #: The initial exploration's action standard deviation, as a fraction of each action
@@ -126,3 +128,20 @@ def build_envs(make_env: Callable[..., EnvBase], trials: int, rollouts: int) -> 
     return copies, evaluation, env
 
 
+@dataclass
+class FeaturedEnvPlayers:
+    """``build(m)`` of a worker pool (:mod:`torch_pepper.envs.player_pool`): a
+    :class:`PassPlayer` of ``make_env(num_envs=m)`` under the feature transform
+    ``feature_transform(features, **transform)``; picklable where ``make_env`` is.
+    """
+
+    make_env: Callable[..., EnvBase]
+    features: str
+    transform: dict
+    max_steps: int
+    common_starts: bool = False
+    dtype: torch.dtype = torch.float64
+
+    def __call__(self, m: int) -> PassPlayer:
+        featured = TransformedEnv(make_checked(self.make_env, m), feature_transform(self.features, **self.transform), auto_unwrap=False)
+        return PassPlayer(featured, max_steps=self.max_steps, dtype=self.dtype, common_starts=self.common_starts)

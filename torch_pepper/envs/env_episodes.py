@@ -42,7 +42,7 @@ class EnvEpisodes:
             only by their parameters, and the curves of the mean policy only by the policy.
         pool: instead of ``rollout_env`` (then None): a
             :class:`~torch_pepper.envs.player_pool.PlayerPool` or
-            :class:`~torch_pepper.envs.player_pool.RayPlayerPool` whose ``build(m)`` makes a
+            :class:`~torch_pepper.envs.ray_player_pool.RayPlayerPool` whose ``build(m)`` makes a
             :class:`PassPlayer` of ``m`` rows of the same featured env. Each call's rollouts
             are one pass, worker ``k`` playing rows ``k m .. (k + 1) m - 1`` (``m = ceil(N / W)``)
             with the env seeded ``seed + passes + k m``: for an env that seeds its row ``i``

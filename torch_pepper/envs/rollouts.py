@@ -1,12 +1,11 @@
 """Playing one parameter matrix per rollout on a torchrl env, one pass of its rows at a time:
-:class:`Pass`, :class:`PassPlayer` (the step loop), :class:`FeaturedEnvPlayers` (the workers'
-players), and what they read off an env (:func:`action_dim`, :func:`flat_batch`, the action
+:class:`Pass`, :class:`PassPlayer` (the step loop; the workers' players are
+:class:`~torch_pepper.envs.building.FeaturedEnvPlayers`), and what they read off an env (:func:`action_dim`, :func:`flat_batch`, the action
 bounds, :class:`EnvSetupError`). :class:`~torch_pepper.envs.env_episodes.EnvEpisodes` splits
 a search's rollouts into passes."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -15,9 +14,9 @@ from torch import Tensor
 from torchrl.data import Bounded
 from torchrl.envs import EnvBase, TransformedEnv
 
-from .feature_transforms import ObservationFeatures, feature_transform, find_transform
+from .feature_transforms import ObservationFeatures, find_transform
 
-__all__ = ["EnvSetupError", "FeaturedEnvPlayers", "Pass", "PassPlayer", "action_dim", "flat_batch", "innermost"]
+__all__ = ["EnvSetupError", "Pass", "PassPlayer", "action_dim", "flat_batch", "innermost"]
 
 
 class EnvSetupError(ValueError):
@@ -190,24 +189,3 @@ class PassPlayer:
 
     def close(self) -> None:
         self.env.close(raise_if_closed=False)
-
-
-@dataclass
-class FeaturedEnvPlayers:
-    """``build(m)`` of a worker pool (:mod:`torch_pepper.envs.player_pool`): a
-    :class:`PassPlayer` of ``make_env(num_envs=m)`` under the feature transform
-    ``feature_transform(features, **transform)``; picklable where ``make_env`` is.
-    """
-
-    make_env: Callable[..., EnvBase]
-    features: str
-    transform: dict
-    max_steps: int
-    common_starts: bool = False
-    dtype: torch.dtype = torch.float64
-
-    def __call__(self, m: int) -> PassPlayer:
-        from .building import make_checked  # building imports this module
-
-        featured = TransformedEnv(make_checked(self.make_env, m), feature_transform(self.features, **self.transform), auto_unwrap=False)
-        return PassPlayer(featured, max_steps=self.max_steps, dtype=self.dtype, common_starts=self.common_starts)

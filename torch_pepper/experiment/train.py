@@ -23,6 +23,7 @@ from torch import Tensor
 from torchrl.envs import EnvBase, TransformedEnv
 
 from ..envs.building import (
+    FeaturedEnvPlayers,
     make_checked,
     takes_num_envs,
     build_envs,
@@ -34,7 +35,7 @@ from ..envs.building import (
 )
 from ..envs.feature_transforms import TimeFeatures, feature_transform, find_transform, statistics
 from ..envs.env_episodes import EnvEpisodes
-from ..envs.rollouts import EnvSetupError, FeaturedEnvPlayers, action_dim, flat_batch
+from ..envs.rollouts import EnvSetupError, action_dim, flat_batch
 from ..functional import valid_mask
 from .config import RunConfig
 from .run import run_task
@@ -191,7 +192,8 @@ def _check_spread(make_env: Callable[..., EnvBase], cluster: str | None) -> None
 
 def _pool(players: FeaturedEnvPlayers, workers: int, cluster: str | None):
     """The workers that play the rollouts: local processes, or Ray actors of ``cluster``."""
-    from ..envs.player_pool import PlayerPool, RayPlayerPool
+    from ..envs.player_pool import PlayerPool
+    from ..envs.ray_player_pool import RayPlayerPool
 
     if cluster is None:
         return PlayerPool(workers, players, label="train")

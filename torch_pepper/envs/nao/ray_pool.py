@@ -5,7 +5,7 @@ The actors take the episodes from one queue, as the local pool's processes do, a
 episode's result does not depend on which simulator ran it, so any number of actors gives the
 local pool's episodes bit for bit. An actor that dies (its process or its node) is replaced by
 a fresh one, which runs the dead one's episode again, with one warning naming it; the other
-actors' episodes are kept (:class:`~torch_pepper.envs.player_pool.RayPlayerPool`).
+actors' episodes are kept (:class:`~torch_pepper.envs.ray_player_pool.RayPlayerPool`).
 
 Why actors and not torchrl's ``RayCollector``: a NAO episode is five movement steps and a
 hold that the simulator runs as one call (``episode_from_actions``); a collector would ship
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from functools import partial
 
-from ..player_pool import RayPlayerPool
+from ..ray_player_pool import RayPlayerPool
 from .pool import NaoRolloutPool, _check_settings, _Robots
 from .settings import NaoSimSettings
 
