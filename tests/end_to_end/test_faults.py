@@ -225,7 +225,7 @@ def test_dead_worker_is_retried_then_reported(tmp_path, monkeypatch, capfd):
         # mid-episode, the retry 3 works: recovered); 4 and its retry 5: the mean after
         # iteration 1 (worker 1 found dead both times)
         if len(calls) in (4, 5):
-            self.start(theta[..., 0, 0].numel())
+            self.start()
             kill(self, 1)
         return original(self, theta)
 

@@ -89,9 +89,8 @@ class NaoRolloutPool:
     def worker_pids(self) -> list[int]:
         return self.players.worker_pids
 
-    def start(self, rollouts: int | None = None) -> None:
-        """Start the workers (done lazily otherwise; each simulates one episode at a time,
-        so ``rollouts`` does not matter)."""
+    def start(self) -> None:
+        """Start the workers, each with its one-robot env (done lazily otherwise)."""
         self.players.start(1)
 
     # ---------------------------------------------------------------- episodes
