@@ -256,7 +256,7 @@ def t_nao_thirty() -> str:
                 rows.append(_nao_thirty_row(algo, seed, r["algorithms"][algo]) + [f"at {r['commit']}"])
             else:
                 old = next(row for row in recorded["rows"] if row[:2] == [algo, str(seed)])
-                rows.append(old + ["recorded" + (", before its step-size adaptation" if algo == "pepper-adaptive" else "")])
+                rows.append(old + ["recorded"])
     return _table(recorded["header"] + ["run"], rows)
 
 
