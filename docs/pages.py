@@ -17,7 +17,8 @@ and this script rewrites what lies between them from ``docs/results/*.json``::
 
 ``curves`` draws the learning curves of several runs of one task in one figure (with
 ``torch_pepper.plotting.plot_curves``; LABEL renames a run's one algorithm). ``extract`` keeps of a run's ``results.json`` what the tables show: its config, and per
-algorithm each curve at the checkpoints, the final per-trial values and the seconds. A
+algorithm each curve at the checkpoints, the final per-trial values and the seconds; a few
+files hold a table derived from runs instead (``header`` and ``rows``). A
 result file records the command that made it and the commit it ran at; files marked
 ``"recorded"`` hold numbers of earlier runs whose ``results.json`` was not kept, copied from
 the page they first appeared on, and the page says so next to them.

@@ -36,8 +36,8 @@ def test_result_file_is_strict_json_with_its_provenance(path):
     assert "commit" in data
     if data.get("recorded"):
         assert data["source"]
-    else:
-        assert data["command"] and data["commit"] and data["algorithms"]
+    else:  # a run's extract, or a table derived from runs by the command it names
+        assert data["command"] and data["commit"] and (data.get("algorithms") or (data["header"] and data["rows"]))
 
 
 @pytest.mark.parametrize("page", pages.PAGES)
