@@ -2,7 +2,7 @@
 on HalfCheetah: 1 and 2 Ray actors against 1 and 2 local workers, on one local Ray cluster of
 two nodes with one CPU each (``ray.cluster_utils.Cluster``), all in one run.
 
-    python benchmarks/cluster.py [--tasks nao,halfcheetah] [--rollouts 20] [--trials 2] [--repeats 5]
+    python benchmarks/cluster.py [--tasks nao,halfcheetah] [--rollouts 20] [--trials 2] [--repeats 5] [--rounds 3]
 
 - ``nao``: one ``episode`` call of ``NaoRolloutPool`` (local) and ``NaoRayPool`` (Ray) on
   ``rollouts`` draws ``theta ~ N(0, 0.01)``, ``(26, 2)`` each.
@@ -13,8 +13,10 @@ two nodes with one CPU each (``ray.cluster_utils.Cluster``), all in one run.
   ``trials x rollouts / W`` rows. Needs the ``[gym]`` extra.
 
 Start-up (processes, actors, simulators) is excluded: every configuration plays one call
-first. Every time is the best of ``--repeats`` calls on the same draws for every
-configuration; the results are checked bit-identical between the local pool and Ray with
+first. The four configurations run one after another, in ``--rounds`` rounds (this shared
+host's speed drifts by up to 2x over minutes; the rounds spread every configuration over the
+drift). Every time is the best over the rounds of ``--repeats`` calls on the same draws for
+every configuration; the results are checked bit-identical between the local pool and Ray with
 the same number of workers. Ratios are between best times, measured in the same process.
 The goals: Ray with 2 actors at least 1.7x Ray with 1, and within 1.15x of the local pool
 with 2 workers.
@@ -104,6 +106,7 @@ def main() -> None:
     parser.add_argument("--rollouts", type=int, default=20)
     parser.add_argument("--trials", type=int, default=2, help="HalfCheetah's learners (NAO: one)")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -113,24 +116,29 @@ def main() -> None:
     nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
     nodes.add_node(num_cpus=1)
     ray.init(address=nodes.address, include_dashboard=False, log_to_driver=False)
-    print(f"{args.rollouts} rollouts per iteration, {os.cpu_count()} CPU cores, best of {args.repeats}")
+    print(f"{args.rollouts} rollouts per iteration, {os.cpu_count()} CPU cores, best of {args.rounds} rounds of "
+          f"{args.repeats}")
     try:
         for task in args.tasks.split(","):
             draws, make = {"nao": nao, "halfcheetah": halfcheetah}[task](args.rollouts, args.repeats, args.trials)
             times, results = {}, {}
+            for round_ in range(args.rounds):
+                for workers in (1, 2):
+                    for kind in ("local", "ray"):
+                        call, close = make(kind, workers)
+                        try:
+                            best, median, out = timed(call, draws)
+                        finally:
+                            close()
+                        times[kind, workers] = min(best, times.get((kind, workers), best))
+                        results[kind, workers] = out
+                        print(f"{task} round {round_ + 1} {kind:5s} {workers} worker{'s' * (workers > 1)}: best "
+                              f"{best:.2f} s, median {median:.2f} s per iteration")
             for workers in (1, 2):
-                for kind in ("local", "ray"):
-                    call, close = make(kind, workers)
-                    try:
-                        best, median, out = timed(call, draws)
-                    finally:
-                        close()
-                    times[kind, workers], results[kind, workers] = best, out
-                    print(f"{task} {kind:5s} {workers} worker{'s' * (workers > 1)}: best {best:.2f} s, median "
-                          f"{median:.2f} s per iteration")
                 same = all(torch.equal(a["next", "reward"], b["next", "reward"])
                            for a, b in zip(results["local", workers], results["ray", workers]))
                 print(f"  local and Ray with {workers}: {'bit-identical' if same else 'DIFFERENT'} rewards")
+            print(f"{task}: best of the rounds: " + ", ".join(f"{k} {w}: {t:.2f} s" for (k, w), t in times.items()))
             print(f"{task}: Ray 2 actors vs 1: {times['ray', 1] / times['ray', 2]:.2f}x faster (goal >= 1.7x); "
                   f"Ray 2 actors vs the local pool of 2: {times['ray', 2] / times['local', 2]:.2f}x its time "
                   f"(goal <= 1.15x); local 2 workers vs 1: {times['local', 1] / times['local', 2]:.2f}x faster")

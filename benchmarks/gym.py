@@ -10,7 +10,10 @@ for ``steps`` steps (HalfCheetah never ends early):
 
 - ``plain``: ``gymnasium.make_vec(..., vectorization_mode="sync")`` and a numpy loop.
 - ``train``: one :class:`torch_pepper.envs.env_episodes.EnvEpisodes` call, the whole of ``train``'s
-  per-iteration sampling (through torchrl's ``GymWrapper`` and transforms).
+  per-iteration sampling: torchrl's ``GymWrapper`` and transforms reset the copies, and the
+  steps go to Gymnasium's vector env directly (:mod:`torch_pepper.envs.gym_steps`).
+- ``train, torchrl steps``: the same call with every step through torchrl's ``GymWrapper``
+  and transforms (``step_and_maybe_reset``), the loop the direct steps replace.
 - ``train iteration``: a whole ``train`` iteration (sampling, the EM update, and the
   evaluation of the mean policy on one more episode, stepped alone), from a 5-iteration
   ``train`` run, per iteration (its initial evaluation included).
@@ -62,7 +65,7 @@ def plain_loop(env_id: str, theta: np.ndarray, loc, scale, steps: int, seed: int
     return elapsed
 
 
-def train_sampling(env_id: str, theta: torch.Tensor, loc, scale, steps: int, seed: int) -> float:
+def train_sampling(env_id: str, theta: torch.Tensor, loc, scale, steps: int, seed: int, direct: bool = True) -> float:
     from torch_pepper.envs import GymFactory
     from torch_pepper.envs.feature_transforms import feature_transform
     from torch_pepper.envs.env_episodes import EnvEpisodes
@@ -71,6 +74,8 @@ def train_sampling(env_id: str, theta: torch.Tensor, loc, scale, steps: int, see
     n = theta.shape[0]
     env = TransformedEnv(GymFactory(env_id)(num_envs=n), feature_transform("observation"), auto_unwrap=False)
     episodes = EnvEpisodes(env, env, max_steps=steps, groups=1, seed=seed)
+    if not direct:
+        episodes.players["rollout"].direct = None
     with torch.no_grad():
         episodes.moments.mean.copy_(torch.as_tensor(loc))
         episodes.moments.m2.copy_(torch.as_tensor(scale) ** 2)
@@ -158,6 +163,7 @@ def main(argv=None) -> None:
     runs = {
         "plain": lambda: plain_loop(args.env, theta.numpy(), loc, scale, args.steps, args.seed),
         "train": lambda: train_sampling(args.env, theta, loc, scale, args.steps, args.seed),
+        "train, torchrl steps": lambda: train_sampling(args.env, theta, loc, scale, args.steps, args.seed, False),
         "collector": lambda: collector(args.env, theta, loc, scale, args.steps, args.seed),
         "mujoco": lambda: mujoco_floor(args.env, args.rollouts, args.steps, args.seed),
     }
@@ -167,9 +173,9 @@ def main(argv=None) -> None:
             times.setdefault(name, []).append(fn())
     times["train iteration"] = [train_iteration(args.env, args.rollouts, args.steps, args.seed)]
     base = statistics.median(times["plain"])
-    for name in ("mujoco", "plain", "train", "train iteration", "collector"):
+    for name in ("mujoco", "plain", "train", "train, torchrl steps", "train iteration", "collector"):
         t = statistics.median(times[name])
-        print(f"{name:>16}: {t:7.2f} s  {frames / t:9.0f} steps/s  {t / base:5.2f}x plain   "
+        print(f"{name:>20}: {t:7.2f} s  {frames / t:9.0f} steps/s  {t / base:5.2f}x plain   "
               f"(runs {', '.join(f'{x:.2f}' for x in times[name])})")
 
 

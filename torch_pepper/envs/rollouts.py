@@ -15,6 +15,7 @@ from torchrl.data import Bounded
 from torchrl.envs import EnvBase, TransformedEnv
 
 from .feature_transforms import ObservationFeatures, find_transform
+from .gym_steps import direct_steps
 
 __all__ = ["EnvSetupError", "Pass", "PassPlayer", "action_dim", "flat_batch", "innermost"]
 
@@ -140,6 +141,7 @@ class PassPlayer:
         self.bounds = _action_bounds(env, dtype)
         self.seed_rows = _row_seeder(env) if common_starts else None
         self.stepped = False
+        self.direct = direct_steps(env, self.max_steps)  # Gymnasium's vector env stepped past torchrl's wrapper
 
     def __call__(self, job: Pass) -> TensorDictBase:
         env, theta, obs = self.env, job.theta, self.observation
@@ -154,10 +156,27 @@ class PassPlayer:
                 env.set_seed(job.env_seed)
             except NotImplementedError:  # an env without seeding: its own randomness decides
                 pass
-        keys = ["features", ("next", "reward"), ("next", "done")] + (list(obs.in_keys) if obs is not None else [])
         td = env.reset(_reset_every_row(env) if self.stepped else None)
+        if self.direct is not None:
+            buffers, trailing = self.direct.play(td, theta, self.bounds, job.real, T, self.dtype), self.direct.trailing
+        else:
+            buffers, trailing = self._torchrl_steps(td, theta, job.real)
+        out = TensorDict({key: buf.reshape(n, T, *trailing[key]) for key, buf in buffers.items()}, batch_size=[n, T])
+        # done from each row's first end on: the env's later episodes in a row, and the padding
+        done = out.get(("next", "done"))
+        out.set(("next", "done"), done.to(torch.long).cumsum(1) > 0)
+        phi = out.get("features").to(self.dtype)
+        out.set("features", phi)
+        out.set("action", (theta.unsqueeze(1) @ phi.unsqueeze(-1)).squeeze(-1))  # Theta phi, unclipped
+        out.set(("next", "reward"), out.get(("next", "reward")).to(self.dtype))
+        return out
+
+    def _torchrl_steps(self, td: TensorDictBase, theta: Tensor, real: int) -> tuple[dict, dict]:
+        """torchrl's step loop from the reset ``td``: ``{key: (n, T, m)}`` buffers and per-row shapes."""
+        env, obs, n, T = self.env, self.observation, theta.shape[0], self.max_steps
         self.stepped = True
-        ended = torch.arange(n, device=theta.device) >= job.real  # padded rows never hold the pass up
+        keys = ["features", ("next", "reward"), ("next", "done")] + (list(obs.in_keys) if obs is not None else [])
+        ended = torch.arange(n, device=theta.device) >= real  # padded rows never hold the pass up
         buffers, trailing = {}, {}  # key -> (n, T, m) and its per-step shape: each step copied in
         action_shape, action_dtype = env.action_spec.shape, env.action_spec.dtype
         for t in range(T):
@@ -177,15 +196,7 @@ class PassPlayer:
             if bool(ended.all()):
                 break
             td = following
-        out = TensorDict({key: buf.reshape(n, T, *trailing[key]) for key, buf in buffers.items()}, batch_size=[n, T])
-        # done from each row's first end on: the env's later episodes in a row, and the padding
-        done = out.get(("next", "done"))
-        out.set(("next", "done"), done.to(torch.long).cumsum(1) > 0)
-        phi = out.get("features").to(self.dtype)
-        out.set("features", phi)
-        out.set("action", (theta.unsqueeze(1) @ phi.unsqueeze(-1)).squeeze(-1))  # Theta phi, unclipped
-        out.set(("next", "reward"), out.get(("next", "reward")).to(self.dtype))
-        return out
+        return buffers, trailing
 
     def close(self) -> None:
         self.env.close(raise_if_closed=False)

@@ -270,8 +270,9 @@ GYM = TaskSpec(
         # train's defaults (names.py)
         features=DEFAULT_FEATURES, max_steps=None, weighting="reps", temperature=None, space=None,
         eval_episodes=1, common_starts=False,
-        # the rollouts in this process: every worker pays torchrl's ~2.5 ms per step in full,
-        # so workers pay only for many rows (HalfCheetah, 40 rows: 1.26x on 2; benchmarks/cluster.py)
+        # the rollouts in this process: a worker process builds the env from its id, and an env
+        # registered only in the user's own process (gymnasium.register in a script) is unknown
+        # there; --workers 2 is 1.76x on HalfCheetah's 40 rows (benchmarks/cluster.py)
         workers=1,
     )),
     options=(
