@@ -59,11 +59,11 @@ def direct_steps(env: EnvBase, max_steps: int) -> DirectGymSteps | None:
     ``StepCounter`` that truncates no earlier than ``max_steps``, :class:`TimeFeatures`,
     :class:`ObservationFeatures` of the ``"observation"`` entry, the ``CatTensors`` that
     joins both) over torchrl's ``GymWrapper`` of Gymnasium's ``SyncVectorEnv`` of Box
-    observations and actions, resetting in the same step (``GymFactory``'s envs), without
-    frame skip or pixels. Any other transform or env: None.
+    observations and actions, resetting in the same step (``GymFactory``'s envs), on the CPU,
+    without frame skip or pixels. Any other transform or env: None.
     """
-    if not isinstance(env, TransformedEnv):
-        return None
+    if not isinstance(env, TransformedEnv) or (env.device is not None and env.device.type != "cpu"):
+        return None  # the steps' numpy arrays become CPU tensors
     env.observation_spec  # builds the transforms' specs: ObservationFeatures finds its keys there
     parts = list(env.transform.transforms) if isinstance(env.transform, Compose) else [env.transform]
     counter = next((t for t in parts if isinstance(t, StepCounter)), None)
@@ -92,8 +92,8 @@ class DirectGymSteps:
     (``[n]``, torchrl's, with ``"features"``), plays ``a_t = clip(Theta phi_t)`` until each of
     the first ``real`` rows has ended or ``max_steps`` steps -> ``{key: (n, T, m)}`` buffers of
     ``"features"``, ``("next", "reward")``, ``("next", "done")`` and ``"observation"`` (when
-    observation features read it), in the wrapper's dtypes, zero after the last step played,
-    and their per-row shapes: what torchrl's loop in ``PassPlayer`` records.
+    observation features read it), in the wrapper's dtypes, zero after the last step played:
+    what torchrl's loop in ``PassPlayer`` records. :attr:`trailing`: each key's per-row shape.
     """
 
     def __init__(self, env: EnvBase, vec, counter: StepCounter | None, time: TimeFeatures | None,
