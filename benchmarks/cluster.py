@@ -67,10 +67,8 @@ def nao(rollouts: int, repeats: int, trials: int):
 def halfcheetah(rollouts: int, repeats: int, trials: int):
     """The draws and ``make(kind, workers) -> (call, close)`` of HalfCheetah's rollouts as ``train`` plays them."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from torchrl.envs import TransformedEnv
-
     from torch_pepper.envs import GymFactory
-    from torch_pepper.envs.feature_transforms import feature_transform
+    from torch_pepper.envs.feature_transforms import with_features
     from torch_pepper.envs.player_pool import PlayerPool
     from torch_pepper.envs.ray_player_pool import RayPlayerPool
     from torch_pepper.envs.env_episodes import EnvEpisodes
@@ -83,8 +81,7 @@ def halfcheetah(rollouts: int, repeats: int, trials: int):
 
     def make(kind: str, workers: int):
         pool = PlayerPool(workers, players) if kind == "local" else RayPlayerPool("auto", workers, players)
-        evaluation = TransformedEnv(GymFactory("HalfCheetah-v5")(num_envs=trials),
-                                    feature_transform("observation", **transform))
+        evaluation = with_features(GymFactory("HalfCheetah-v5")(num_envs=trials), "observation", **transform)
         episodes = EnvEpisodes(None, evaluation, max_steps=T, groups=trials, seed=0, pool=pool)
 
         def call(theta):

@@ -67,12 +67,11 @@ def plain_loop(env_id: str, theta: np.ndarray, loc, scale, steps: int, seed: int
 
 def train_sampling(env_id: str, theta: torch.Tensor, loc, scale, steps: int, seed: int, direct: bool = True) -> float:
     from torch_pepper.envs import GymFactory
-    from torch_pepper.envs.feature_transforms import feature_transform
+    from torch_pepper.envs.feature_transforms import with_features
     from torch_pepper.envs.env_episodes import EnvEpisodes
-    from torchrl.envs import TransformedEnv
 
     n = theta.shape[0]
-    env = TransformedEnv(GymFactory(env_id)(num_envs=n), feature_transform("observation"), auto_unwrap=False)
+    env = with_features(GymFactory(env_id)(num_envs=n), "observation")
     episodes = EnvEpisodes(env, env, max_steps=steps, groups=1, seed=seed)
     if not direct:
         episodes.players["rollout"].direct = None
@@ -99,14 +98,12 @@ def train_iteration(env_id: str, rollouts: int, steps: int, seed: int) -> float:
 def collector(env_id: str, theta: torch.Tensor, loc, scale, steps: int, seed: int) -> float:
     from tensordict.nn import TensorDictModule
     from torchrl.collectors import Collector
-    from torchrl.envs import TransformedEnv
 
     from torch_pepper.envs import GymFactory
-    from torch_pepper.envs.feature_transforms import ObservationFeatures, feature_transform, find_transform
+    from torch_pepper.envs.feature_transforms import ObservationFeatures, find_transform, with_features
 
     n = theta.shape[0]
-    env = TransformedEnv(GymFactory(env_id)(num_envs=n), feature_transform("observation", max_steps=steps),
-                         auto_unwrap=False)
+    env = with_features(GymFactory(env_id)(num_envs=n), "observation", max_steps=steps)
     env.observation_spec
     find_transform(env, ObservationFeatures).set_statistics(torch.as_tensor(loc), torch.as_tensor(scale))
     spec = env.action_spec

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
-from torchrl.envs import EnvBase, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs import EnvBase, SerialEnv, StepCounter
 
-from .feature_transforms import ObservationFeatures, TimeFeatures, feature_transform, find_transform
+from .feature_transforms import ObservationFeatures, TimeFeatures, find_transform, with_features
 from .rollouts import EnvSetupError, PassPlayer, innermost
 
 __all__ = ["ACTION_SPREAD", "PROBE_STEPS", "FeaturedEnvPlayers", "build_envs", "default_init_variance", "env_name", "episode_length",
@@ -132,7 +132,7 @@ def build_envs(make_env: Callable[..., EnvBase], trials: int, rollouts: int) -> 
 class FeaturedEnvPlayers:
     """``build(m)`` of a worker pool (:mod:`torch_pepper.envs.player_pool`): a
     :class:`PassPlayer` of ``make_env(num_envs=m)`` under the feature transform
-    ``feature_transform(features, **transform)``; picklable where ``make_env`` is.
+    ``feature_transform(features, **transform)`` (:func:`with_features`); picklable where ``make_env`` is.
     """
 
     make_env: Callable[..., EnvBase]
@@ -143,5 +143,5 @@ class FeaturedEnvPlayers:
     dtype: torch.dtype = torch.float64
 
     def __call__(self, m: int) -> PassPlayer:
-        featured = TransformedEnv(make_checked(self.make_env, m), feature_transform(self.features, **self.transform), auto_unwrap=False)
+        featured = with_features(make_checked(self.make_env, m), self.features, **self.transform)
         return PassPlayer(featured, max_steps=self.max_steps, dtype=self.dtype, common_starts=self.common_starts)

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from torch import Tensor
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase
 
 from ..envs.building import (
     FeaturedEnvPlayers,
@@ -33,7 +33,7 @@ from ..envs.building import (
     mean_square_norm,
     probe_length,
 )
-from ..envs.feature_transforms import TimeFeatures, feature_transform, find_transform, statistics
+from ..envs.feature_transforms import TimeFeatures, find_transform, statistics, with_features
 from ..envs.env_episodes import EnvEpisodes
 from ..envs.rollouts import EnvSetupError, action_dim, flat_batch
 from ..functional import valid_mask
@@ -225,9 +225,8 @@ def _env_task(make_env, env: EnvBase | None, eval_base: EnvBase, first: EnvBase,
     # the passes stop at T themselves: a StepCounter is needed only for the time features
     transform = dict(max_steps=T if "time" in c.features else None, num_features=c.num_features,
                      observation_keys=c.observation_keys)
-    eval_env = TransformedEnv(eval_base, feature_transform(c.features, **transform), auto_unwrap=False)
-    rollout_env = eval_env if env is eval_base else None if env is None else TransformedEnv(
-        env, feature_transform(c.features, **transform), auto_unwrap=False)
+    eval_env = with_features(eval_base, c.features, **transform)
+    rollout_env = eval_env if env is eval_base else None if env is None else with_features(env, c.features, **transform)
     action_spec = eval_env.action_spec
     if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
         raise EnvSetupError(f"train needs continuous actions; {label} has {type(action_spec).__name__} "
