@@ -19,6 +19,8 @@ keeps torchrl's loop.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 from torchrl.envs import CatTensors, Compose, EnvBase, StepCounter, TransformedEnv
@@ -88,8 +90,8 @@ def direct_steps(env: EnvBase, max_steps: int) -> DirectGymSteps | None:
 class DirectGymSteps:
     """Steps a pass on the Gymnasium vector env under ``env`` (built by :func:`direct_steps`).
 
-    ``play(td, theta, bounds, real, max_steps, dtype)``: from the reset TensorDict ``td``
-    (``[n]``, torchrl's, with ``"features"``), plays ``a_t = clip(Theta phi_t)`` until each of
+    ``play(td, act, real, max_steps)``: from the reset TensorDict ``td`` (``[n]``, torchrl's,
+    with ``"features"``), plays the actions ``act(phi_t)`` ``(n, d)`` until each of
     the first ``real`` rows has ended or ``max_steps`` steps -> ``{key: (n, T, m)}`` buffers of
     ``"features"``, ``("next", "reward")``, ``("next", "done")`` and ``"observation"`` (when
     observation features read it), in the wrapper's dtypes, zero after the last step played:
@@ -115,9 +117,8 @@ class DirectGymSteps:
         tf = None if self.time is None else self.time._apply_transform(count)
         return of if tf is None else tf if of is None else torch.cat([tf, of], -1)
 
-    def play(self, td, theta: Tensor, bounds: tuple[Tensor, Tensor] | None, real: int, max_steps: int,
-             dtype: torch.dtype) -> dict:
-        n, T = theta.shape[0], max_steps
+    def play(self, td, act: Callable[[Tensor], Tensor], real: int, max_steps: int) -> dict:
+        n, T = td.batch_size.numel(), max_steps
         observation = td.get("observation").reshape(n, -1) if self.obs is not None else None
         count = td.get("step_count").reshape(n, 1) if self.counter is not None else None
         phi = td.get("features").reshape(n, -1)
@@ -131,9 +132,7 @@ class DirectGymSteps:
             buffers["features"][:, t] = phi
             if observation is not None:
                 buffers["observation"][:, t] = observation
-            a = (theta @ phi.to(dtype).unsqueeze(-1)).squeeze(-1)  # (n, d)
-            if bounds is not None:
-                a = torch.minimum(torch.maximum(a, bounds[0]), bounds[1])
+            a = act(phi)
             ob, reward, terminated, truncated, _ = self.vec.step(a.reshape(self.action_shape).to(self.action_dtype).numpy())
             done = torch.from_numpy(terminated | truncated).reshape(n, 1)
             if count is not None:

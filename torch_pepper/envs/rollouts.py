@@ -158,7 +158,8 @@ class PassPlayer:
                 pass
         td = env.reset(_reset_every_row(env) if self.stepped else None)
         if self.direct is not None:
-            buffers, trailing = self.direct.play(td, theta, self.bounds, job.real, T, self.dtype), self.direct.trailing
+            buffers = self.direct.play(td, lambda phi: self._actions(theta, phi), job.real, T)
+            trailing = self.direct.trailing
         else:
             buffers, trailing = self._torchrl_steps(td, theta, job.real)
         out = TensorDict({key: buf.reshape(n, T, *trailing[key]) for key, buf in buffers.items()}, batch_size=[n, T])
@@ -171,6 +172,14 @@ class PassPlayer:
         out.set(("next", "reward"), out.get(("next", "reward")).to(self.dtype))
         return out
 
+    def _actions(self, theta: Tensor, phi: Tensor) -> Tensor:
+        """``Theta phi`` ``(n, d)`` of features ``phi`` ``(n, p)`` (in the player's dtype),
+        clipped to the env's action bounds."""
+        a = (theta @ phi.to(self.dtype).unsqueeze(-1)).squeeze(-1)
+        if self.bounds is not None:
+            a = torch.minimum(torch.maximum(a, self.bounds[0]), self.bounds[1])
+        return a
+
     def _torchrl_steps(self, td: TensorDictBase, theta: Tensor, real: int) -> tuple[dict, dict]:
         """torchrl's step loop from the reset ``td``: ``{key: (n, T, m)}`` buffers and per-row shapes."""
         env, obs, n, T = self.env, self.observation, theta.shape[0], self.max_steps
@@ -180,10 +189,7 @@ class PassPlayer:
         buffers, trailing = {}, {}  # key -> (n, T, m) and its per-step shape: each step copied in
         action_shape, action_dtype = env.action_spec.shape, env.action_spec.dtype
         for t in range(T):
-            phi = td.get("features").reshape(n, -1).to(self.dtype)
-            a = (theta @ phi.unsqueeze(-1)).squeeze(-1)  # (n, d)
-            if self.bounds is not None:
-                a = torch.minimum(torch.maximum(a, self.bounds[0]), self.bounds[1])
+            a = self._actions(theta, td.get("features").reshape(n, -1))
             td.set("action", a.reshape(action_shape).to(action_dtype))
             td, following = env.step_and_maybe_reset(td)
             for key in keys:
