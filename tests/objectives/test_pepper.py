@@ -94,3 +94,23 @@ def test_batched_learners_equal_a_loop_over_learners():
         i, j = divmod(idx, 3)
         for name, p in one.named_parameters():
             assert torch.allclose(getattr(pol, name)[i, j], p, atol=1e-10, rtol=0), name
+
+
+@pytest.mark.parametrize("space", ["action", "parameter"])
+def test_under_random_selection_the_old_mean_keeps_the_exploration_and_the_midpoint_shrinks_it(space):
+    # rewards independent of the exploration (random selection), REPS weights over every
+    # rollout, 2000 learners. Measured from the old mean (c = 1, CMA-ES's rank-mu centre)
+    # the residuals' scatter is unbiased: what the new W W^T + D loses on average is EM's own
+    # fit of W to few effective samples, and it shrinks as they grow; from the midpoint
+    # (c = 0.5) the mean step's share (1 - c^2) / mu_eff of the scatter is lost on top
+    def size_ratio(centre, H):
+        pol = pepper(B=(2000,), n=2)
+        before = PePPERLoss(pol, weighting="reps", epsilon=1.0).exploration_variance()
+        loss = PePPERLoss(pol, weighting="reps", epsilon=1.0, exploration_centre=centre, space=space,
+                          variance_floor=0.0)
+        out = loss.em_step(rollout_batch(pol, H=H, T=6, seed=1))
+        return float((loss.exploration_variance() / before).detach().mean()), float(out["ess"].mean())
+
+    (old, mu_eff), (mid, _), (old_many, _) = size_ratio(1.0, 12), size_ratio(0.5, 12), size_ratio(1.0, 48)
+    assert 1 - old < 0.12 and 1 - old_many < (1 - old) / 2, (old, old_many)  # standard errors ~0.01
+    assert mid < old * (1 - 0.5 * 0.75 / mu_eff), (old, mid, mu_eff)

@@ -207,6 +207,9 @@ class SearchSettings:
         step_size: ``pepper-adaptive``'s step-size rule on top of EM: ``"csa"`` (cumulative
             step-size adaptation, its default) or None (EM alone, its behaviour before CSA),
             see :class:`~torch_pepper.PePPERLoss`.
+        exploration_centre: where ``pepper-adaptive`` measures the exploration from, the old
+            mean's share ``c`` of ``(1 - c) M' + c M_old``; None for its default
+            (:data:`~torch_pepper.search.ADAPTIVE_CENTRE`), see :class:`~torch_pepper.PePPERLoss`.
         credit: how REPS credits the steps of a rollout (``pepper-adaptive``):
             ``"episode"`` for tasks with dynamics, ``"features"`` for tasks whose step reward
             depends on that step's action alone (see :class:`~torch_pepper.PePPERLoss`).
@@ -229,6 +232,7 @@ class SearchSettings:
     epsilon: float = 1.0
     space: str = "action"
     step_size: str | None = "csa"
+    exploration_centre: float | None = None
     credit: str = "episode"
     mean0: Tensor | None = None
     seed: int = 0

@@ -25,13 +25,19 @@ from .pibb import PIBBSearch
 __all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "COMPARISON", "PI2_COVARIANCES", "PI2_CREDITS", "REGISTRY",
            "Algorithm", "make_search"]
 
-#: ``pepper-adaptive`` (beyond the thesis; measured on the arm, see docs/peers.md): the run's
-#: PePPER (its ``latent_dim``, diagonal noise) with REPS weighting of all rollouts under this
-#: KL bound (credited as the task says, :attr:`SearchSettings.credit`), the exploration
-#: measured from halfway between the old and the new mean, and cumulative step-size
-#: adaptation of the exploration (:attr:`SearchSettings.step_size`).
+#: ``pepper-adaptive`` (beyond the thesis; measured in docs/peers.md): the run's PePPER (its
+#: ``latent_dim``, diagonal noise) with REPS weighting of all rollouts under this KL bound
+#: (credited as the task says, :attr:`SearchSettings.credit`), the exploration measured from
+#: the old mean (:data:`ADAPTIVE_CENTRE`), and cumulative step-size adaptation of the
+#: exploration (:attr:`SearchSettings.step_size`).
 ADAPTIVE_EPSILON = 1.0
-ADAPTIVE_CENTRE = 0.5
+#: The old mean's share of the point ``pepper-adaptive`` measures its exploration from
+#: (:attr:`SearchSettings.exploration_centre`): 1, the mean the rollouts were drawn around, as
+#: CMA-ES's rank-mu update does. Only there is the residuals' scatter unbiased under random
+#: selection -- from ``(1 - c) M' + c M_old`` it is ``1 - (1 - c^2) / mu_eff`` of the
+#: exploration -- which is what the step-size adaptation presumes: it then alone decides
+#: when the exploration narrows. 0.5 was the default before (docs/peers.md).
+ADAPTIVE_CENTRE = 1.0
 
 
 @dataclass(frozen=True)
@@ -95,12 +101,14 @@ def _pepper(s: SearchSettings, *, noise: str) -> Search:
 
 def _pepper_adaptive(s: SearchSettings) -> Search:
     """PePPER (diagonal) with REPS weighting (:data:`ADAPTIVE_EPSILON`, the task's credit), the
-    exploration measured from :data:`ADAPTIVE_CENTRE` and ``s.step_size`` (CSA by default);
+    exploration measured from ``s.exploration_centre`` (:data:`ADAPTIVE_CENTRE` by default) and
+    ``s.step_size`` (CSA by default);
     ignores ``elites`` and ``temperature``."""
     g = _generator(s)
+    centre = ADAPTIVE_CENTRE if s.exploration_centre is None else s.exploration_centre
     policy = PePPERPolicy(latent_dim=s.latent_dim, noise="diagonal", generator=g, **_policy_kwargs(s))
     loss = PePPERLoss(policy, elites=None, weighting="reps", epsilon=ADAPTIVE_EPSILON, credit=s.credit,
-                      exploration_centre=ADAPTIVE_CENTRE, step_size=s.step_size, variance_floor=s.variance_floor,
+                      exploration_centre=centre, step_size=s.step_size, variance_floor=s.variance_floor,
                       generator=g, space=s.space)
     return _start(PePPERSearch(policy, loss, rollouts=s.rollouts, generator=g), s)
 
