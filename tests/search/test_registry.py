@@ -1,5 +1,6 @@
 """The search registry (``search/registry.py``)."""
 
+import pytest
 import torch
 
 from torch_pepper import names
@@ -11,3 +12,17 @@ def test_algorithm_names_are_the_search_registry():
     from torch_pepper.search import REGISTRY
 
     assert tuple(REGISTRY) == names.ALGORITHMS
+
+
+def test_pepper_adaptive_measures_its_exploration_from_the_old_mean_unless_told_otherwise():
+    # the default centre, an explicit one, and an out-of-range one (PePPERLoss's error)
+    from torch_pepper.search import ADAPTIVE_CENTRE, make_search
+
+    kw = dict(action_dim=2, feature_dim=3, batch_shape=(2,), rollouts=6, elites=None, init_variance=0.1,
+              latent_dim=1)
+    assert ADAPTIVE_CENTRE == 1.0
+    assert make_search("pepper-adaptive", **kw).loss.exploration_centre == 1.0
+    assert make_search("pepper-adaptive", exploration_centre=0.5, **kw).loss.exploration_centre == 0.5
+    assert make_search("pepper", exploration_centre=0.5, **kw).loss.exploration_centre == 0.0  # the thesis's
+    with pytest.raises(ValueError, match="exploration_centre"):
+        make_search("pepper-adaptive", exploration_centre=1.5, **kw)

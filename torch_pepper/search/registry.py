@@ -102,8 +102,7 @@ def _pepper(s: SearchSettings, *, noise: str) -> Search:
 def _pepper_adaptive(s: SearchSettings) -> Search:
     """PePPER (diagonal) with REPS weighting (:data:`ADAPTIVE_EPSILON`, the task's credit), the
     exploration measured from ``s.exploration_centre`` (:data:`ADAPTIVE_CENTRE` by default) and
-    ``s.step_size`` (CSA by default);
-    ignores ``elites`` and ``temperature``."""
+    ``s.step_size`` (CSA by default); ignores ``elites`` and ``temperature``."""
     g = _generator(s)
     centre = ADAPTIVE_CENTRE if s.exploration_centre is None else s.exploration_centre
     policy = PePPERPolicy(latent_dim=s.latent_dim, noise="diagonal", generator=g, **_policy_kwargs(s))
