@@ -105,11 +105,11 @@ def test_under_random_selection_the_old_mean_keeps_the_exploration_and_the_midpo
     # (c = 0.5) the mean step's share (1 - c^2) / mu_eff of the scatter is lost on top
     def size_ratio(centre, H):
         pol = pepper(B=(2000,), n=2)
-        before = PePPERLoss(pol, weighting="reps", epsilon=1.0).exploration_variance()
         loss = PePPERLoss(pol, weighting="reps", epsilon=1.0, exploration_centre=centre, space=space,
                           variance_floor=0.0)
+        before = loss.exploration_variance().detach()
         out = loss.em_step(rollout_batch(pol, H=H, T=6, seed=1))
-        return float((loss.exploration_variance() / before).detach().mean()), float(out["ess"].mean())
+        return float((loss.exploration_variance().detach() / before).mean()), float(out["ess"].mean())
 
     (old, mu_eff), (mid, _), (old_many, _) = size_ratio(1.0, 12), size_ratio(0.5, 12), size_ratio(1.0, 48)
     assert 1 - old < 0.12 and 1 - old_many < (1 - old) / 2, (old, old_many)  # standard errors ~0.01
