@@ -16,7 +16,7 @@ from torch_pepper.tasks.bukin import ridge_angle_deg
 
 torch.set_num_threads(1)
 g = torch.Generator().manual_seed(0)
-# the command's documented choices: s0 = 4, lambda = 0.01, a variance floor of 1e-12
+# the command's documented choices: s0 = 4, lambda = 0.01, a numerical variance floor of 1e-28
 defaults = TASKS["bukin"].defaults
 
 env = BukinEnv(dtype=torch.float64)

@@ -9,7 +9,7 @@ when the command runs. This module imports neither torch, pybullet nor matplotli
 a module with ``run(cfg, out, *, progress=True, resume=False, logger=None, **options)``.
 
 >>> TASKS["bukin"].defaults["variance_floor"]
-1e-12
+1e-28
 >>> sorted(TASKS)
 ['arm', 'bukin', 'gym', 'nao']
 """
@@ -241,10 +241,14 @@ BUKIN = TaskSpec(
         # while s0 = 4 puts the mean on the ridge in all of them (median f 0.10, 0.18, 0.42;
         # W aligned within 10 deg in 10/10 trials each).
         init_variance=4.0,
-        # On the ridge f = 100 sqrt(|dy|), so f(mean) < 0.5 needs the exploration across
-        # the ridge to reach |dy| ~ 1e-5; the library's default floor 1e-6 (std 1e-3) would
-        # hold f near 3.
-        variance_floor=1e-12,
+        # A numerical floor only (std 1e-14, a few of float64's steps at |x| = 15): on the
+        # ridge f = 100 sqrt(|dy|), so the mean's f measures how far across the ridge the
+        # exploration has narrowed, and any floor that binds sets it. The library's default
+        # 1e-6 (std 1e-3) holds f near 3; 1e-12 (std 1e-6), this task's default before,
+        # still held the across-ridge part of f at 0.01-0.03 for every algorithm that
+        # applies the floor (pycma's CMA-ES has none). From 1e-20 to 1e-34 the median f of
+        # pepper, pepper-adaptive, pibb and pi2 moves by at most 2e-4 (seed 0).
+        variance_floor=1e-28,
         # lambda of the reward exp(-lambda f), through the library's log-space transform:
         # within the 5 elites the weights then still tell samples apart on the ridge
         # (f differences of ~1-100), without collapsing onto the single best one.

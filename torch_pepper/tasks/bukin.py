@@ -4,7 +4,7 @@ Setup (the thesis's): d = 2, p = 1, phi = 1, T = 1; 20 samples, 5 best, 100 iter
 10 trials; each trial's initial mean uniform in x in [-15, -5], y in [-3, 3].
 
 The documented choices beyond the thesis -- the reward's ``lambda = 0.01``, ``s0 = 4`` and
-the variance floor ``1e-12`` -- are the command's defaults, ``TASKS["bukin"].defaults``
+the variance floor ``1e-28`` -- are the command's defaults, ``TASKS["bukin"].defaults``
 (:mod:`torch_pepper.tasks`), where their measurements are given.
 """
 
