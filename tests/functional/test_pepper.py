@@ -73,6 +73,31 @@ def test_e_step_equals_gaussian_conditional_from_joint_covariance():
         assert torch.allclose(phi_sq[i] * C, post, atol=1e-12)
 
 
+def test_float32_e_step_with_a_variance_floor_far_below_the_exploration_matches_float64():
+    """W's columns nearly collinear and D at 1e-12 against W ~ 1e-2: float32's P = I + W^T D^-1 W
+    loses the I (for some learners its Cholesky fails, for others it is inaccurate). Those
+    learners are computed in float64; an ordinary learner in the same batch keeps float32's
+    own result bit for bit."""
+    g = torch.Generator().manual_seed(0)
+    B, d, n, N = 9, 26, 4, 30
+    W = 1e-2 * torch.randn(B, d, n, generator=g, dtype=torch.float64)
+    W[:-1, :, -1] = W[:-1, :, 0] + 1e-2 * torch.logspace(-3, -5, B - 1, dtype=torch.float64)[:, None] * torch.randn(
+        B - 1, d, generator=g, dtype=torch.float64)
+    D = torch.full((B, d), 1e-12, dtype=torch.float64)
+    D[-1] = 1e-2  # the ordinary learner
+    r = 1e-2 * torch.randn(B, N, d, generator=g, dtype=torch.float64)
+    W32, D32, r32 = W.float(), D.float(), r.float()
+    P32 = torch.eye(n) + W32.transpose(-1, -2) @ (W32 / D32.unsqueeze(-1))
+    assert bool((torch.linalg.cholesky_ex(P32).info != 0).any())  # the case exists in float32
+    Ez, C = F.pepper_e_step(r32, W32, D32)
+    Ez64, C64 = F.pepper_e_step(r32.double(), W32.double(), D32.double())
+    assert Ez.dtype == C.dtype == torch.float32
+    assert torch.allclose(Ez.double(), Ez64, rtol=1e-5, atol=1e-6 * Ez64.abs().max())
+    assert torch.allclose(C.double(), C64, rtol=1e-5, atol=1e-6)
+    alone = F.pepper_e_step(r32[-1:], W32[-1:], D32[-1:])
+    assert torch.equal(Ez[-1:], alone[0]) and torch.equal(C[-1:], alone[1])
+
+
 def test_unexcited_feature_keeps_its_old_mean_exactly():
     g = torch.Generator().manual_seed(0)
     phi = torch.rand(2, 40, 4, generator=g, dtype=torch.float64) + 0.1

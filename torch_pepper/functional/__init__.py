@@ -35,6 +35,7 @@ from .ars import ars_update
 from .latent import grow_latent_column, latent_column_variances, principal_axes, prune_latent_column
 from .pepper import (
     COLLINEARITY_THRESHOLD,
+    E_STEP_ROUNDING,
     EXCITATION_THRESHOLD,
     excited_features,
     feature_excitation,

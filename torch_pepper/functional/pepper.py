@@ -11,6 +11,7 @@ from .rewards import _total_weight
 __all__ = [
     "EXCITATION_THRESHOLD",
     "COLLINEARITY_THRESHOLD",
+    "E_STEP_ROUNDING",
     "feature_weights",
     "feature_excitation",
     "excited_features",
@@ -168,6 +169,12 @@ def mean_update(a: Tensor, phi: Tensor, Q: Tensor, M_old: Tensor | None = None) 
     return torch.where(exact[..., None, None], M_exact, M_fallback)
 
 
+#: The share of the identity in ``I + W^T D^-1 W`` that its entries' rounding error may reach
+#: before :func:`pepper_e_step` computes a learner in float64: ``eps * max diag``. The thesis's
+#: runs stay far below it (the arm at its variance floor 1e-6: at most 0.004).
+E_STEP_ROUNDING = 0.1
+
+
 def pepper_e_step(r: Tensor, W: Tensor, D: Tensor) -> tuple[Tensor, Tensor]:
     """Posterior of the latent ``z = Z^T phi`` given a residual, Eqs. (3.12, 3.13), Alg. 2.
 
@@ -188,10 +195,23 @@ def pepper_e_step(r: Tensor, W: Tensor, D: Tensor) -> tuple[Tensor, Tensor]:
     Wd = W / D.unsqueeze(-1)  # D^-1 W: (*B, d, n)
     eye = torch.eye(n, dtype=W.dtype, device=W.device)
     P = eye + W.transpose(-1, -2) @ Wd  # C^-1 = I + W^T D^-1 W: (*B, n, n), SPD
-    L = torch.linalg.cholesky(P)
+    L, info = torch.linalg.cholesky_ex(P)
+    if W.dtype == torch.float64 and bool((info != 0).any()):
+        torch.linalg.cholesky(P)  # raises torch's error, naming the batch element
     C = torch.cholesky_solve(eye.expand_as(P), L)  # (*B, n, n)
     # E[z] = C W^T D^-1 r for every sample at once: solve P X = (D^-1 W)^T r^T
     Ez = torch.cholesky_solve(Wd.transpose(-1, -2) @ r.transpose(-1, -2), L).transpose(-1, -2)
+    if W.dtype != torch.float64:
+        # P >= I exactly, but where D is tiny against W W^T (a variance floor far below the
+        # exploration) the rounding error of P's entries approaches the I that keeps it
+        # definite: C and E[z] lose the directions W barely spans, or P is no longer definite
+        # at all. Those learners are computed in float64; all others bit for bit as before.
+        rounding = torch.finfo(W.dtype).eps * torch.diagonal(P, dim1=-2, dim2=-1).amax(-1)  # (*B,)
+        redo = (info != 0) | (rounding > E_STEP_ROUNDING)
+        if bool(redo.any()):
+            Ez64, C64 = pepper_e_step(r.double(), W.double(), D.double())
+            Ez = torch.where(redo[..., None, None], Ez64.to(Ez.dtype), Ez)
+            C = torch.where(redo[..., None, None], C64.to(C.dtype), C)
     return Ez, C
 
 
