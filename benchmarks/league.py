@@ -1,5 +1,6 @@
-"""Every algorithm on a suite of tasks: one table (mean +- standard error at each task's
-checkpoints, and the rank) and one picture (each task's normalised score with 95 %
+"""Every algorithm on a suite of tasks: one summary table (each algorithm's normalised score
+over the tasks and its rank on each), one table per task (mean +- standard error at each
+task's checkpoints, and the rank) and one picture (each task's normalised score with 95 %
 stratified-bootstrap intervals, and their mean over tasks, as rliable draws them).
 
     python benchmarks/league.py [--profile quick|full] [--algos all] [--tasks arm15,bukin,...]
@@ -167,6 +168,24 @@ def bootstrap(scores: dict[str, dict[str, np.ndarray]], algo: str, reps: int = 2
     return point, float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))
 
 
+def summary(scores: dict[str, dict[str, np.ndarray]], finals: dict[str, dict[str, np.ndarray]]) -> str:
+    """The one table of the whole league: per algorithm, its normalised score averaged over
+    the tasks with the 95 % interval of :func:`bootstrap`, and its rank on each task (by the
+    final mean; ties share a rank), best first."""
+    tasks = list(scores)
+    algos = sorted({a for t in tasks for a in scores[t]}, key=lambda a: -bootstrap(scores, a, reps=1)[0])
+    lines = ["| algorithm | normalised score, mean over tasks (95 % interval) | "
+             + " | ".join(f"rank: {t}" for t in tasks) + " |", "|---|---|" + "---|" * len(tasks)]
+    for a in algos:
+        m, lo, hi = bootstrap(scores, a)
+        ranks = []
+        for t in tasks:
+            means = {b: x.mean() for b, x in finals[t].items()}
+            ranks.append(str(1 + sum(v > means[a] for v in means.values())) if a in means else "-")
+        lines.append(f"| {a} | {m:.2f} ({lo:.2f} to {hi:.2f}) | " + " | ".join(ranks) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def picture(scores: dict[str, dict[str, np.ndarray]], path: Path) -> None:
     import matplotlib
 
@@ -220,8 +239,10 @@ def main() -> None:
     out = args.out / args.profile
     runs = {t.name: run_task(t, args.algos, out / t.name) for t in tasks}
     text, finals, starts = table(tasks, runs)
+    scores = normalised(finals, starts)
+    text = summary(scores, finals) + text
     (out / "league.md").write_text(text)
-    picture(normalised(finals, starts), out / "league.png")
+    picture(scores, out / "league.png")
     print(text)
     print(f"table: {out / 'league.md'}; picture: {out / 'league.png'}")
 
