@@ -281,6 +281,7 @@ TABLES = {
     "arm-variances": t_arm_variances,
     "arm-adaptive": t_arm_adaptive,
     "credit-ablation": lambda: _stored("arm_credit_ablation"),
+    "league": lambda: _stored("league_quick"),
     "bukin": t_bukin,
     "ip": t_ip,
     "reacher": lambda: _gym_runs("reacher", REACHER, _reacher),
