@@ -189,7 +189,8 @@ def pepper_e_step(r: Tensor, W: Tensor, D: Tensor) -> tuple[Tensor, Tensor]:
 
     Returns:
         ``Ez``: ``(*B, N, n)`` and ``C``: ``(*B, n, n)`` (the posterior covariance is
-        ``|phi|^2 C``).
+        ``|phi|^2 C``). Below float64, a learner whose ``I + W^T D^-1 W`` the dtype does not
+        resolve (:data:`E_STEP_ROUNDING`) is computed in float64 and returned in the dtype.
     """
     n = W.shape[-1]
     Wd = W / D.unsqueeze(-1)  # D^-1 W: (*B, d, n)
