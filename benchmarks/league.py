@@ -17,10 +17,11 @@ best improvement each algorithm made.
 Profiles (2 cores, 24 GiB; every installed algorithm, seed 0):
 
 - ``quick``: the arm at 5, 15 and 60 deg^2 (10 trials, 100 iterations), Bukin (10 trials),
-  InvertedPendulum-v5 (3 trials, 20 iterations of 20 rollouts).
+  InvertedPendulum-v5 (3 trials, 20 iterations of 20 rollouts): 19.5 minutes.
 - ``full``: the arm (30 trials, 200 iterations), Bukin (10 trials), NAO (10 trials, 30
   iterations), InvertedPendulum-v5 and Swimmer-v5 (10 trials), HalfCheetah-v5 (3 trials,
-  100 iterations).
+  100 iterations): about 20 hours, estimated from the per-algorithm seconds of the runs kept
+  in ``docs/results/`` (NAO about 12 of them, HalfCheetah 5-6).
 """
 
 from __future__ import annotations
