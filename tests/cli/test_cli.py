@@ -64,7 +64,7 @@ def test_defaults_build_the_documented_run_config(name, tmp_path, monkeypatch):
         "nao": RunConfig(algos=["pepper"], trials=1, iterations=30, rollouts=20, elites=5, latent_dim=5,
                          init_variance=0.01, variance_floor=1e-6),
         "bukin": RunConfig(algos=["pepper"], trials=10, iterations=100, rollouts=20, elites=5, latent_dim=1,
-                           init_variance=4.0, variance_floor=1e-12, extra={"temperature": 0.01}),
+                           init_variance=4.0, variance_floor=1e-28, extra={"temperature": 0.01}),
         # None: derived from the env by torch_pepper.train
         "gym": RunConfig(algos=["pepper-adaptive"], trials=1, iterations=100, rollouts=20, elites=None,
                          latent_dim=None, init_variance=None, variance_floor=1e-6,
