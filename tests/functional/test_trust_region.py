@@ -66,6 +66,18 @@ def policy(g, B=3, d=5, p=4, n=2, noise="diagonal"):
     return pol
 
 
+def test_a_float32_exploration_its_dtype_cannot_resolve_gets_a_clear_error():
+    """D at 1e-12 against nearly collinear W ~ 1e-2: float32 rounds I + W^T D^-1 W to an
+    indefinite matrix; the KL and entropy say so, and what to do, instead of a bare LinAlgError."""
+    g = torch.Generator().manual_seed(0)
+    W = 1e-2 * torch.randn(8, 26, 4, generator=g, dtype=torch.float64)
+    W[..., -1] = W[..., 0] + 1e-7 * torch.randn(8, 26, generator=g, dtype=torch.float64)
+    D = torch.full((8, 26), 1e-12, dtype=torch.float64)
+    assert torch.isfinite(F.lowrank_logdet(W, D)).all()  # float64 resolves it
+    with pytest.raises(RuntimeError, match="raise variance_floor, or run the search in float64"):
+        F.lowrank_logdet(W.float(), D.float())
+
+
 @pytest.mark.parametrize("centre,estep,noise", [(0.0, "new-mean", "diagonal"), (0.5, "new-mean", "diagonal"),
                                                (0.5, "old-mean", "diagonal"), (0.0, "new-mean", "isotropic")])
 def test_the_regularised_update_ends_in_the_plain_update_and_the_old_distribution(centre, estep, noise):

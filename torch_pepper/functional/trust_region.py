@@ -69,7 +69,13 @@ def _latent_precision(W: Tensor, D: Tensor) -> tuple[Tensor, Tensor]:
     """``D^-1 W`` ``(*B, d, n)`` and the Cholesky factor of ``I + W^T D^-1 W`` ``(*B, n, n)``."""
     Wd = W / D.unsqueeze(-1)
     eye = torch.eye(W.shape[-1], dtype=W.dtype, device=W.device)
-    return Wd, torch.linalg.cholesky(eye + W.transpose(-1, -2) @ Wd)
+    L, info = torch.linalg.cholesky_ex(eye + W.transpose(-1, -2) @ Wd)
+    if bool((info != 0).any()):  # P >= I exactly: only rounding makes it indefinite
+        raise RuntimeError(
+            f"I + W^T D^-1 W is not positive definite in {W.dtype} (the exploration's diagonal D, down to "
+            f"{float(D.min()):.3g}, is too small against W, up to {float(W.abs().max()):.3g}, for the dtype's "
+            "rounding): raise variance_floor, or run the search in float64")
+    return Wd, L
 
 
 def lowrank_logdet(W: Tensor, D: Tensor) -> Tensor:
