@@ -120,6 +120,12 @@ def checkpoint_stats(task: LeagueTask, entry: dict, iteration: int, trials: int)
     return mean, std / math.sqrt(trials) if trials > 1 else float("nan")
 
 
+def ranks(means: dict[str, float]) -> dict[str, int]:
+    """Each algorithm's rank by its mean, 1 the best: one more than the algorithms above it, so
+    ties share a rank."""
+    return {a: 1 + sum(v > m for v in means.values()) for a, m in means.items()}
+
+
 def table(tasks: list[LeagueTask], runs: dict[str, dict]) -> tuple[str, dict[str, dict[str, np.ndarray]], dict]:
     """The markdown table, every task's per-trial final scores by algorithm, and its start."""
     lines, finals, starts = [], {}, {}
@@ -135,7 +141,7 @@ def table(tasks: list[LeagueTask], runs: dict[str, dict]) -> tuple[str, dict[str
         finals[task.name] = last
         starts[task.name] = float(np.mean([checkpoint_stats(task, res["algorithms"][a], 0, trials)[0] for a in algos]))
         order = sorted(algos, key=lambda a: -cells[a][-1][0])
-        rank = {a: 1 + sum(cells[b][-1][0] > cells[a][-1][0] for b in algos) for a in algos}  # ties share a rank
+        rank = ranks({a: cells[a][-1][0] for a in algos})
         what = {"return": "return", "success": "share of trials succeeding", "f": "-log10 f at the mean"}[task.score]
         lines.append(f"\n**{task.name}** ({what}; mean +- standard error over {trials} trials; rank at the last)\n")
         lines.append("| algorithm | " + " | ".join(f"it. {c}" for c in task.checkpoints) + " | rank |")
@@ -169,21 +175,23 @@ def bootstrap(scores: dict[str, dict[str, np.ndarray]], algo: str, reps: int = 2
     return point, float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))
 
 
+def best_first(scores: dict[str, dict[str, np.ndarray]]) -> list[str]:
+    """Every algorithm of ``scores``, by its normalised score averaged over the tasks, best first."""
+    return sorted({a for t in scores for a in scores[t]}, key=lambda a: -bootstrap(scores, a, reps=1)[0])
+
+
 def summary(scores: dict[str, dict[str, np.ndarray]], finals: dict[str, dict[str, np.ndarray]]) -> str:
     """The one table of the whole league: per algorithm, its normalised score averaged over
     the tasks with the 95 % interval of :func:`bootstrap`, and its rank on each task (by the
     final mean; ties share a rank), best first."""
     tasks = list(scores)
-    algos = sorted({a for t in tasks for a in scores[t]}, key=lambda a: -bootstrap(scores, a, reps=1)[0])
+    by_task = {t: ranks({a: float(x.mean()) for a, x in finals[t].items()}) for t in tasks}
     lines = ["| algorithm | normalised score, mean over tasks (95 % interval) | "
              + " | ".join(f"rank: {t}" for t in tasks) + " |", "|---|---|" + "---|" * len(tasks)]
-    for a in algos:
+    for a in best_first(scores):
         m, lo, hi = bootstrap(scores, a)
-        ranks = []
-        for t in tasks:
-            means = {b: x.mean() for b, x in finals[t].items()}
-            ranks.append(str(1 + sum(v > means[a] for v in means.values())) if a in means else "-")
-        lines.append(f"| {a} | {m:.2f} ({lo:.2f} to {hi:.2f}) | " + " | ".join(ranks) + " |")
+        cells = [str(by_task[t][a]) if a in by_task[t] else "-" for t in tasks]
+        lines.append(f"| {a} | {m:.2f} ({lo:.2f} to {hi:.2f}) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -194,7 +202,7 @@ def picture(scores: dict[str, dict[str, np.ndarray]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = list(scores)
-    algos = sorted({a for t in tasks for a in scores[t]}, key=lambda a: -bootstrap(scores, a, reps=1)[0])
+    algos = best_first(scores)
     fig, axes = plt.subplots(1, len(tasks) + 1, figsize=(2.1 * (len(tasks) + 1) + 1.5, 0.32 * len(algos) + 1.6),
                              sharey=True)
     y = np.arange(len(algos))[::-1]
