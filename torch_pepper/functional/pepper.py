@@ -175,6 +175,18 @@ def mean_update(a: Tensor, phi: Tensor, Q: Tensor, M_old: Tensor | None = None) 
 E_STEP_ROUNDING = 0.1
 
 
+def _factor_latent_precision(W: Tensor, D: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``D^-1 W`` ``(*B, d, n)``, the latent precision ``P = I + W^T D^-1 W`` ``(*B, n, n)``, its
+    Cholesky factor and ``torch.linalg.cholesky_ex``'s ``info`` ``(*B,)`` (non-zero where the
+    dtype's rounding has made ``P``, exactly ``>= I``, indefinite): what the E-step and the step
+    control's Woodbury forms share. ``D``: ``(*B, d)`` or ``(*B, 1)``."""
+    Wd = W / D.unsqueeze(-1)  # D^-1 W
+    eye = torch.eye(W.shape[-1], dtype=W.dtype, device=W.device)
+    P = eye + W.transpose(-1, -2) @ Wd  # C^-1 = I + W^T D^-1 W, SPD
+    L, info = torch.linalg.cholesky_ex(P)
+    return Wd, P, L, info
+
+
 def pepper_e_step(r: Tensor, W: Tensor, D: Tensor) -> tuple[Tensor, Tensor]:
     """Posterior of the latent ``z = Z^T phi`` given a residual, Eqs. (3.12, 3.13), Alg. 2.
 
@@ -192,11 +204,8 @@ def pepper_e_step(r: Tensor, W: Tensor, D: Tensor) -> tuple[Tensor, Tensor]:
         ``|phi|^2 C``). Below float64, a learner whose ``I + W^T D^-1 W`` the dtype does not
         resolve (:data:`E_STEP_ROUNDING`) is computed in float64 and returned in the dtype.
     """
-    n = W.shape[-1]
-    Wd = W / D.unsqueeze(-1)  # D^-1 W: (*B, d, n)
-    eye = torch.eye(n, dtype=W.dtype, device=W.device)
-    P = eye + W.transpose(-1, -2) @ Wd  # C^-1 = I + W^T D^-1 W: (*B, n, n), SPD
-    L, info = torch.linalg.cholesky_ex(P)
+    Wd, P, L, info = _factor_latent_precision(W, D)
+    eye = torch.eye(W.shape[-1], dtype=W.dtype, device=W.device)
     if W.dtype == torch.float64 and bool((info != 0).any()):
         torch.linalg.cholesky(P)  # raises torch's error, naming the batch element
     C = torch.cholesky_solve(eye.expand_as(P), L)  # (*B, n, n)

@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .pepper import feature_weights
+from .pepper import _factor_latent_precision, feature_weights
 
 __all__ = [
     "lowrank_logdet",
@@ -67,9 +67,7 @@ __all__ = [
 
 def _latent_precision(W: Tensor, D: Tensor) -> tuple[Tensor, Tensor]:
     """``D^-1 W`` ``(*B, d, n)`` and the Cholesky factor of ``I + W^T D^-1 W`` ``(*B, n, n)``."""
-    Wd = W / D.unsqueeze(-1)
-    eye = torch.eye(W.shape[-1], dtype=W.dtype, device=W.device)
-    L, info = torch.linalg.cholesky_ex(eye + W.transpose(-1, -2) @ Wd)
+    Wd, _, L, info = _factor_latent_precision(W, D)
     if bool((info != 0).any()):  # P >= I exactly: only rounding makes it indefinite
         raise RuntimeError(
             f"I + W^T D^-1 W is not positive definite in {W.dtype} (the exploration's diagonal D, down to "
