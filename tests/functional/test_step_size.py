@@ -111,3 +111,77 @@ def test_errors():
         PePPERLoss(pol, step_size="cma")
     with pytest.raises(ValueError, match="choose one step control"):
         PePPERLoss(pol, step_size="csa", kl_bound=1.0)
+
+
+def mirrored_steps(L, k, T, d, p, n, g, tied=False):
+    """``L`` learners' mean steps from ``k`` mirrored pairs (rows h and h + k), per-step
+    weights drawn independently of the exploration (the same within a pair if ``tied``)."""
+    phi = torch.rand(T, p, generator=g, dtype=F64) + 0.1
+    W = torch.randn(L, d, n, generator=g, dtype=F64)
+    D = torch.rand(L, d, generator=g, dtype=F64) + 0.2
+    S = W @ W.transpose(-1, -2) + torch.diag_embed(D)
+    X = torch.linalg.cholesky(S).unsqueeze(1) @ torch.randn(L, k, d, p, generator=g, dtype=F64)
+    M0 = torch.randn(L, d, p, generator=g, dtype=F64)
+    theta = M0.unsqueeze(1) + torch.cat([X, -X], 1)  # (L, 2k, d, p)
+    a = torch.einsum("lkdp,tp->lktd", theta, phi).reshape(L, 2 * k * T, d)
+    Q = torch.rand(L, k, T, generator=g, dtype=F64) ** 3
+    Q = torch.cat([Q, Q if tied else torch.rand(L, k, T, generator=g, dtype=F64) ** 3], 1).reshape(L, -1)
+    phis = phi.expand(L, 2 * k, T, p).reshape(L, 2 * k * T, p)
+    order = torch.stack([torch.randperm(2 * k, generator=g) for _ in range(L)])  # as a selection sorts them
+    pairing = F.mirrored_pairing(order, 2 * k)
+    keep = lambda x: x.reshape(L, 2 * k, T, *x.shape[2:]).gather(  # noqa: E731
+        1, order.view(L, 2 * k, *([1] * (x.dim() - 1))).expand(L, 2 * k, T, *x.shape[2:])).reshape(x.shape)
+    dM = F.mean_update(keep(a), keep(phis), keep(Q)) - M0
+    return dM, W, D, keep(phis), keep(Q), pairing
+
+
+def test_mirrored_pairs_have_their_own_null_and_their_whitened_step_is_standard_normal():
+    g = torch.Generator().manual_seed(4)
+    L, k = 4000, 4
+    dM, W, D, phi, Q, pairing = mirrored_steps(L, k, 6, 2, 3, 1, g)
+    V = F.mean_step_null(phi, Q, 2 * k, pairing)
+    scale = torch.linalg.eigvalsh(F.mean_step_null(phi, Q, 2 * k))[..., -1]
+    Z = F.whitened_mean_step(dM, W, D, V, scale=scale).reshape(L, -1)
+    assert Z.mean(0).abs().max() < 0.06
+    assert (Z.T @ Z / L - torch.eye(6, dtype=F64)).abs().max() < 0.1
+    # nothing here is uninformative: the same as plain whitening by V^-1/2
+    assert torch.allclose(Z, F.whitened_mean_step(dM, W, D, V).reshape(L, -1), atol=1e-9)
+    # the independent rollouts' null overstates a mirrored step's spread
+    naive = F.whitened_mean_step(dM, W, D, F.mean_step_null(phi, Q, 2 * k)).reshape(L, -1)
+    assert (naive.T @ naive / L).diagonal().mean() < 0.8  # measured 0.64
+
+
+def test_where_both_rollouts_of_every_pair_weigh_the_same_the_step_is_drawn_from_the_null():
+    g = torch.Generator().manual_seed(5)
+    L, k = 4000, 3
+    dM, W, D, phi, Q, pairing = mirrored_steps(L, k, 5, 2, 2, 1, g, tied=True)
+    assert dM.abs().max() < 1e-12  # tied pairs cannot move the mean
+    V = F.mean_step_null(phi, Q, 2 * k, pairing)
+    scale = torch.linalg.eigvalsh(F.mean_step_null(phi, Q, 2 * k))[..., -1]
+    assert (torch.linalg.eigvalsh(V)[..., -1] < 1e-20 * scale).all()
+    Z = F.whitened_mean_step(dM, W, D, V, scale=scale, generator=torch.Generator().manual_seed(0)).reshape(L, -1)
+    assert torch.isfinite(Z).all()
+    assert (Z.T @ Z / L - torch.eye(4, dtype=F64)).abs().max() < 0.1  # the path's null: neither longer nor shorter
+    plain = F.whitened_mean_step(dM, W, D, V)  # without the scale, rounding noise blown up by 1e4 or more
+    assert not torch.allclose(plain.reshape(L, -1).T @ plain.reshape(L, -1) / L, torch.eye(4, dtype=F64), atol=0.1)
+
+
+def test_a_mirrored_search_draws_pairs_through_the_mean_and_survives_tied_pairs():
+    g = torch.Generator().manual_seed(6)
+    pol = PePPERPolicy(action_dim=3, feature_dim=2, latent_dim=2, batch_shape=(4,), dtype=F64, generator=g)
+    kw = dict(weighting="reps", credit="episode", exploration_centre=1.0, step_size="csa", variance_floor=1e-12)
+    search = PePPERSearch(pol, PePPERLoss(pol, mirrored=True, generator=g, **kw), rollouts=8, generator=g,
+                          mirrored=True)
+    theta = search.ask()
+    assert torch.allclose(theta[:, :4] + theta[:, 4:], 2 * pol.M.detach().unsqueeze(1), atol=1e-12)
+    assert not torch.allclose(theta[:, :4], theta[:, 1:5])
+    phi = torch.ones(4, 8, 5, 2, dtype=F64)  # shared features and equal rewards: every pair tied
+    td = TensorDict({"features": phi, "action": torch.einsum("bhdp,bhtp->bhtd", theta, phi),
+                     ("next", "reward"): torch.ones(4, 8, 5, 1, dtype=F64)}, batch_size=[4, 8, 5])
+    for _ in range(3):
+        search.tell(td)
+        assert torch.isfinite(pol.W).all() and torch.isfinite(pol.D).all()
+    with pytest.raises(ValueError, match="rollouts H must be even"):
+        PePPERSearch(pol, search.loss, rollouts=7, generator=g, mirrored=True)
+    with pytest.raises(ValueError, match="mirrored=True needs an even number of rollouts"):
+        search.loss.em_step(td[:, :7])

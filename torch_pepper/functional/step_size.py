@@ -16,6 +16,13 @@ For a weighted average (PoWER-style episode weights with shared features) ``V`` 
 ``sum_h q_h^2 / (sum_h q_h)^2 I``, CMA's ``1 / mu_eff``. In parameter space the samples are
 the columns of ``Theta`` and the same formula holds.
 
+Mirrored rollouts (``Theta = M +- X_i``, one draw for two rollouts: the mean step's share of
+the exploration then cancels wherever both rollouts of a pair weigh the same) move the mean
+by ``sum_i X_i G_i B^-1`` with ``G_i = B_h - B_h'``, so ``V = B^-1 (sum_i G_i G_i) B^-1``
+(:func:`mirrored_pairing`). Where both rollouts of every pair weigh the same ``V`` vanishes
+and so does the step: that direction is uninformative, and :func:`whitened_mean_step` draws
+its entries from the null.
+
 The path and the factor (:func:`csa_step`), in ``m = d p`` dimensions with ``mu_eff`` the
 rollouts' effective number: ``c = (mu_eff + 2) / (m + mu_eff + 5)``,
 ``damping = 1 + 2 max(0, sqrt((mu_eff - 1) / (m + 1)) - 1) + c``,
@@ -39,7 +46,7 @@ from torch import Tensor
 
 from .pepper import feature_weights
 
-__all__ = ["symmetric_power", "mean_step_null", "whitened_mean_step", "csa_constants", "csa_step"]
+__all__ = ["symmetric_power", "mean_step_null", "mirrored_pairing", "whitened_mean_step", "csa_constants", "csa_step"]
 
 #: Eigenvalues below this share of the largest are raised to it in :func:`symmetric_power`:
 #: a direction the null barely moves in (collinear features) is not amplified without bound.
@@ -60,32 +67,70 @@ def symmetric_power(X: Tensor, power: float) -> Tensor:
     return (V * lam.pow(power).unsqueeze(-2)) @ V.transpose(-1, -2)
 
 
-def mean_step_null(phi: Tensor, Q: Tensor, rollouts: int) -> Tensor:
-    """``V = B^-1 (sum_h B_h B_h) B^-1`` ``(*B, p, p)``, float64: the mean step's covariance
+def mean_step_null(phi: Tensor, Q: Tensor, rollouts: int, pairing: Tensor | None = None) -> Tensor:
+    """``V = B^-1 (sum_i G_i G_i) B^-1`` ``(*B, p, p)``, float64: the mean step's covariance
     across feature columns under random selection (see the module's text).
+
+    With independent rollouts ``G_h = B_h``. Mirrored ones (``Theta = M +- X_i``) share their
+    exploration up to its sign, so a pair moves the mean by ``X_i (B_h - B_h') B^-1``: then
+    ``G_i = sum_h pairing[i, h] B_h``.
 
     Args:
         phi: ``(*B, N, p)``; Q: ``(*B, N)``, ``N = rollouts x`` samples per rollout, grouped by
             rollout (as the losses flatten them).
+        pairing: ``(*B, m, rollouts)`` or None (independent rollouts): row ``i`` holds the sign
+            (+1, -1; 0 elsewhere) with which each rollout carries the ``i``-th independent draw.
     """
     w, _ = feature_weights(Q, phi)
     phi, w = phi.double(), w.double()
     per = phi.unflatten(-2, (rollouts, -1))  # (*B, k, T, p)
     Bh = per.transpose(-1, -2) @ (w.unflatten(-1, (rollouts, -1)).unsqueeze(-1) * per)  # (*B, k, p, p)
+    G = Bh if pairing is None else torch.einsum("...ih,...hpq->...ipq", pairing.double(), Bh)
     Binv = symmetric_power(Bh.sum(-3), -1.0)
-    return Binv @ (Bh @ Bh).sum(-3) @ Binv
+    return Binv @ (G @ G).sum(-3) @ Binv
 
 
-def whitened_mean_step(dM: Tensor, W: Tensor, D: Tensor, V: Tensor) -> Tensor:
+def mirrored_pairing(idx: Tensor, drawn: int) -> Tensor:
+    """The :func:`mean_step_null` pairing of rollouts drawn as mirrored pairs, rollout ``h`` and
+    ``h + drawn / 2`` from one draw (``Theta_h = M + X``, ``Theta_{h + drawn/2} = M - X``),
+    of which the kept ones are ``idx`` ``(*B, k)`` -> ``(*B, drawn / 2, k)``.
+
+    >>> mirrored_pairing(torch.tensor([3, 0, 1]), 4).tolist()  # rollouts 1 and 3 are one pair
+    [[0.0, 1.0, 0.0], [-1.0, 0.0, 1.0]]
+    """
+    half = drawn // 2
+    sign = torch.where(idx >= half, -1.0, 1.0).double()  # (*B, k)
+    member = torch.nn.functional.one_hot(idx % half, half).transpose(-1, -2).bool()  # (*B, half, k)
+    return torch.where(member, sign.unsqueeze(-2), torch.zeros((), dtype=torch.float64))
+
+
+def whitened_mean_step(dM: Tensor, W: Tensor, D: Tensor, V: Tensor, *, scale: Tensor | None = None,
+                       generator: torch.Generator | None = None) -> Tensor:
     """``Z = S^-1/2 dM V^-1/2`` ``(*B, d, p)`` (in ``dM``'s dtype), ``S = W W^T + D``: standard
     normal entries when ``dM`` is a mean step under random selection.
 
+    ``scale=None``: ``V``'s eigenvalues are floored at :data:`RELATIVE_EIGENVALUE_FLOOR` times
+    its largest. With ``scale`` ``(*B,)`` (mirrored rollouts, whose null vanishes along a
+    direction where both rollouts of every pair weigh the same: there the mean cannot move),
+    a direction whose eigenvalue is below that share of ``scale`` tells nothing: its
+    entries are drawn from the null itself (``generator``), so that it neither lengthens nor
+    shortens the evolution path.
+
     Args:
         dM: ``(*B, d, p)``; W: ``(*B, d, n)``; D: ``(*B, d)`` or ``(*B, 1)``; V: ``(*B, p, p)``
-            from :func:`mean_step_null`.
+            from :func:`mean_step_null`; scale: ``(*B,)``, the null's size without mirroring.
     """
     S = W.double() @ W.double().transpose(-1, -2) + torch.diag_embed(D.double().expand(W.shape[:-1]))
-    return (symmetric_power(S, -0.5) @ dM.double() @ symmetric_power(V, -0.5)).to(dM.dtype)
+    left = symmetric_power(S, -0.5) @ dM.double()
+    if scale is None:
+        return (left @ symmetric_power(V, -0.5)).to(dM.dtype)
+    V = V.double()
+    lam, U = torch.linalg.eigh(0.5 * (V + V.transpose(-1, -2)))
+    informative = lam > RELATIVE_EIGENVALUE_FLOOR * scale.double().unsqueeze(-1)  # (*B, p)
+    Z = left @ U * torch.where(informative, lam, torch.ones_like(lam)).rsqrt().unsqueeze(-2)
+    noise = torch.randn(Z.shape, generator=generator, dtype=Z.dtype, device=Z.device)
+    Z = torch.where(informative.unsqueeze(-2), Z, noise)
+    return (Z @ U.transpose(-1, -2)).to(dM.dtype)
 
 
 def csa_constants(dims: int, mu_eff: Tensor) -> tuple[Tensor, Tensor]:

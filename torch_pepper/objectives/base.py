@@ -32,7 +32,8 @@ class EMBatch:
     its total return ``Q_1`` under top-k -- in the safe power-of-two scale of
     :func:`~torch_pepper.functional.reward_scale` -- its REPS weight under REPS);
     ``theta``: ``(*B, k, d, p)`` or None; ``returns``: ``(*B, H)`` every rollout's total
-    return (after the reward transform; signed under REPS), for diagnostics.
+    return (after the reward transform; signed under REPS), for diagnostics; ``idx``:
+    ``(*B, k)`` the selected rollouts' rows in the batch.
     :meth:`excited`: ``(*B, p)`` the features the weighted samples excite.
     """
 
@@ -42,6 +43,7 @@ class EMBatch:
     rollout_weight: Tensor
     theta: Tensor | None
     returns: Tensor
+    idx: Tensor
     _excited: Tensor | None = field(default=None, repr=False, compare=False)
 
     def excited(self) -> Tensor:
@@ -84,7 +86,7 @@ def in_parameter_space(batch: EMBatch) -> EMBatch:
 
     ``a``: ``(*B, k p, d)`` the columns ``Theta_h e_j``; ``phi``: ``(*B, k p, p)`` the unit
     vectors ``e_j``; ``Q``: ``(*B, k p)`` the rollout weights ``R_h``, repeated per column.
-    ``rollout_weight``, ``theta`` and ``returns`` are kept.
+    ``rollout_weight``, ``theta``, ``returns`` and ``idx`` are kept.
     """
     theta = batch.theta  # (*B, k, d, p)
     *lead, k, d, p = theta.shape
@@ -92,7 +94,8 @@ def in_parameter_space(batch: EMBatch) -> EMBatch:
     eye = torch.eye(p, dtype=theta.dtype, device=theta.device)
     phi = eye.expand(*lead, k, p, p).reshape(*lead, k * p, p)
     Q = batch.rollout_weight.to(theta.dtype).unsqueeze(-1).expand(*lead, k, p).reshape(*lead, k * p)
-    return EMBatch(a=a, phi=phi, Q=Q, rollout_weight=batch.rollout_weight, theta=theta, returns=batch.returns)
+    return EMBatch(a=a, phi=phi, Q=Q, rollout_weight=batch.rollout_weight, theta=theta, returns=batch.returns,
+                   idx=batch.idx)
 
 
 def _all_finite(x: Tensor) -> bool:
@@ -288,7 +291,7 @@ class _EMLoss(LossModule):
         pick = lambda x: F.gather_rollouts(x, w.idx, nb)  # noqa: E731
         flat = lambda x: x.reshape(*x.shape[:nb], k * T, *x.shape[nb + 2 :])  # noqa: E731
         batch = EMBatch(a=flat(pick(a)), phi=flat(pick(phi)), Q=flat(w.Q), rollout_weight=w.rollout_weight,
-                        theta=None if theta is None else pick(theta), returns=w.returns)
+                        theta=None if theta is None else pick(theta), returns=w.returns, idx=w.idx)
         if self.space == "parameter":
             self._require_theta(batch)
             batch = in_parameter_space(batch)

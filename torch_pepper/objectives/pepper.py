@@ -40,7 +40,10 @@ class PePPERLoss(_EMLoss):
     distribution under random selection, accumulate in :attr:`step_path`; after each
     update the exploration ``W W^T + D`` is scaled up where the path is longer than under
     random selection (the steps go one way) and down where it is shorter (they cancel).
-    ``None`` (the default): EM alone.
+    ``None`` (the default): EM alone. ``mirrored=True`` tells it that the batch's rollouts
+    come in mirrored pairs, rows ``h`` and ``h + H / 2`` drawn as ``M +- X``
+    (:class:`~torch_pepper.search.EMSearch` with ``mirrored=True`` draws them so), whose
+    mean steps have their own null (:func:`~torch_pepper.functional.mirrored_pairing`).
 
     Step control (beyond the thesis; :mod:`torch_pepper.functional.trust_region`). With
     ``entropy_loss=gamma`` the new exploration ``W W^T + D`` loses at most ``gamma`` nats of
@@ -87,6 +90,7 @@ class PePPERLoss(_EMLoss):
         kl_bound: float | None = None,
         entropy_loss: float | None = None,
         step_size: str | None = None,
+        mirrored: bool = False,
         generator: torch.Generator | None = None,
         **kwargs,
     ) -> None:
@@ -96,7 +100,7 @@ class PePPERLoss(_EMLoss):
         if step_size is not None and (kl_bound is not None or entropy_loss is not None):
             raise ValueError("step_size='csa' rescales the exploration after the update, which would void kl_bound "
                              "and entropy_loss: choose one step control (step_size=None with the bounds)")
-        self.step_size = step_size
+        self.step_size, self.mirrored = step_size, bool(mirrored)
         self.step_path: Tensor | None = None  # (*B, d, p): CSA's evolution path, zeros before the first update
         for name, bound in (("kl_bound", kl_bound), ("entropy_loss", entropy_loss)):
             if bound is not None and (isinstance(bound, bool) or not (bound > 0 and math.isfinite(bound))):
@@ -157,8 +161,17 @@ class PePPERLoss(_EMLoss):
     def _adapted_scale(self, batch, dM: Tensor, W: Tensor, D: Tensor, W_old: Tensor, D_old: Tensor
                        ) -> tuple[Tensor, Tensor, Tensor]:
         """CSA: ``W, D`` scaled by the path's verdict on the mean step ``dM``, and the new path."""
-        V = F.mean_step_null(batch.phi, batch.Q, batch.rollout_weight.shape[-1])
-        Z = F.whitened_mean_step(dM, W_old, D_old, V)
+        k = batch.rollout_weight.shape[-1]
+        if self.mirrored:
+            drawn = batch.returns.shape[-1]
+            if drawn % 2:
+                raise ValueError(f"mirrored=True needs an even number of rollouts, mirrored pairs h and h + H/2; "
+                                 f"the batch has H={drawn}")
+            V = F.mean_step_null(batch.phi, batch.Q, k, F.mirrored_pairing(batch.idx, drawn))
+            scale = torch.linalg.eigvalsh(F.mean_step_null(batch.phi, batch.Q, k))[..., -1]
+            Z = F.whitened_mean_step(dM, W_old, D_old, V, scale=scale, generator=self.generator)
+        else:
+            Z = F.whitened_mean_step(dM, W_old, D_old, F.mean_step_null(batch.phi, batch.Q, k))
         path = torch.zeros_like(dM) if self.step_path is None else self.step_path.to(dM)
         path, log_f = F.csa_step(path, Z, F.effective_sample_size(batch.rollout_weight))
         f = torch.exp(log_f)

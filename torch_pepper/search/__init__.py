@@ -20,11 +20,12 @@ from .em import EMSearch, PePPERSearch
 from .gaussian import GaussianSearch
 from .pi2 import PI2Search
 from .pibb import PIBBSearch
-from .registry import ADAPTIVE_CENTRE, ADAPTIVE_EPSILON, COMPARISON, REGISTRY, Algorithm, make_search
+from .registry import ADAPTIVE_CENTRE, ADAPTIVE_EPSILON, ADAPTIVE_MIRRORED, COMPARISON, REGISTRY, Algorithm, make_search
 
 __all__ = [
     "ADAPTIVE_CENTRE",
     "ADAPTIVE_EPSILON",
+    "ADAPTIVE_MIRRORED",
     "COMPARISON",
     "REGISTRY",
     "ARSSearch",

@@ -210,6 +210,9 @@ class SearchSettings:
         exploration_centre: where ``pepper-adaptive`` measures the exploration from, the old
             mean's share ``c`` of ``(1 - c) M' + c M_old``; None for its default
             (:data:`~torch_pepper.search.ADAPTIVE_CENTRE`), see :class:`~torch_pepper.PePPERLoss`.
+        mirrored: whether ``pepper-adaptive`` draws its rollouts in mirrored pairs
+            (``Theta = M +- X``, see :class:`~torch_pepper.search.EMSearch`); None for its
+            default (:data:`~torch_pepper.search.ADAPTIVE_MIRRORED`).
         credit: how REPS credits the steps of a rollout (``pepper-adaptive``):
             ``"episode"`` for tasks with dynamics, ``"features"`` for tasks whose step reward
             depends on that step's action alone (see :class:`~torch_pepper.PePPERLoss`).
@@ -233,6 +236,7 @@ class SearchSettings:
     space: str = "action"
     step_size: str | None = "csa"
     exploration_centre: float | None = None
+    mirrored: bool | None = None
     credit: str = "episode"
     mean0: Tensor | None = None
     seed: int = 0

@@ -22,7 +22,7 @@ from .em import EMSearch, PePPERSearch
 from .pi2 import PI2Search
 from .pibb import PIBBSearch
 
-__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "COMPARISON", "PI2_COVARIANCES", "PI2_CREDITS", "REGISTRY",
+__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ADAPTIVE_MIRRORED", "COMPARISON", "PI2_COVARIANCES", "PI2_CREDITS", "REGISTRY",
            "Algorithm", "make_search"]
 
 #: ``pepper-adaptive`` (beyond the thesis; measured in docs/peers.md): the run's PePPER (its
@@ -38,6 +38,8 @@ ADAPTIVE_EPSILON = 1.0
 #: exploration -- which is what the step-size adaptation presumes: it then alone decides
 #: when the exploration narrows. 0.5 was the default before (docs/peers.md).
 ADAPTIVE_CENTRE = 1.0
+#: Whether ``pepper-adaptive`` draws mirrored pairs (:attr:`SearchSettings.mirrored`).
+ADAPTIVE_MIRRORED = False
 
 
 @dataclass(frozen=True)
@@ -105,11 +107,12 @@ def _pepper_adaptive(s: SearchSettings) -> Search:
     ``s.step_size`` (CSA by default); ignores ``elites`` and ``temperature``."""
     g = _generator(s)
     centre = ADAPTIVE_CENTRE if s.exploration_centre is None else s.exploration_centre
+    mirrored = ADAPTIVE_MIRRORED if s.mirrored is None else s.mirrored
     policy = PePPERPolicy(latent_dim=s.latent_dim, noise="diagonal", generator=g, **_policy_kwargs(s))
     loss = PePPERLoss(policy, elites=None, weighting="reps", epsilon=ADAPTIVE_EPSILON, credit=s.credit,
-                      exploration_centre=centre, step_size=s.step_size, variance_floor=s.variance_floor,
-                      generator=g, space=s.space)
-    return _start(PePPERSearch(policy, loss, rollouts=s.rollouts, generator=g), s)
+                      exploration_centre=centre, step_size=s.step_size, mirrored=mirrored,
+                      variance_floor=s.variance_floor, generator=g, space=s.space)
+    return _start(PePPERSearch(policy, loss, rollouts=s.rollouts, generator=g, mirrored=mirrored), s)
 
 
 def _power(s: SearchSettings, *, covariance: str) -> Search:
