@@ -114,7 +114,7 @@ def test_errors():
 
 
 def mirrored_steps(L, k, T, d, p, n, g, tied=False):
-    """``L`` learners' mean steps from ``k`` mirrored pairs (rows h and h + k), per-step
+    """``L`` learners' mean steps from ``k`` mirrored pairs (rows ``h`` and ``h + k``), per-step
     weights drawn independently of the exploration (the same within a pair if ``tied``)."""
     phi = torch.rand(T, p, generator=g, dtype=F64) + 0.1
     W = torch.randn(L, d, n, generator=g, dtype=F64)
@@ -181,7 +181,6 @@ def test_a_mirrored_search_draws_pairs_through_the_mean_and_survives_tied_pairs(
     for _ in range(3):
         search.tell(td)
         assert torch.isfinite(pol.W).all() and torch.isfinite(pol.D).all()
-    with pytest.raises(ValueError, match="rollouts H must be even"):
-        PePPERSearch(pol, search.loss, rollouts=7, generator=g, mirrored=True)
-    with pytest.raises(ValueError, match="mirrored=True needs an even number of rollouts"):
-        search.loss.em_step(td[:, :7])
+    odd = PePPERSearch(pol, search.loss, rollouts=7, generator=g, mirrored=True).ask()  # 3 pairs and one draw
+    assert torch.allclose(odd[:, :3] + odd[:, 4:], 2 * pol.M.detach().unsqueeze(1), atol=1e-12)
+    assert torch.equal(F.mirrored_pairing(torch.arange(7), 7).abs().sum(-1), torch.tensor([2.0, 2, 2, 1], dtype=F64))

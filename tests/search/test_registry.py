@@ -26,3 +26,18 @@ def test_pepper_adaptive_measures_its_exploration_from_the_old_mean_unless_told_
     assert make_search("pepper", exploration_centre=0.5, **kw).loss.exploration_centre == 0.0  # the thesis's
     with pytest.raises(ValueError, match="exploration_centre"):
         make_search("pepper-adaptive", exploration_centre=1.5, **kw)
+
+
+def test_pepper_adaptive_draws_mirrored_pairs_unless_told_otherwise():
+    from torch_pepper.search import ADAPTIVE_MIRRORED, make_search
+
+    kw = dict(action_dim=2, feature_dim=3, batch_shape=(2,), rollouts=6, elites=None, init_variance=0.1,
+              latent_dim=1)
+    assert ADAPTIVE_MIRRORED is True
+    s = make_search("pepper-adaptive", **kw)
+    assert s.mirrored and s.loss.mirrored
+    theta = s.ask()
+    assert torch.allclose(theta[:, :3] + theta[:, 3:], 2 * s.mean.unsqueeze(1), atol=1e-6)
+    plain = make_search("pepper-adaptive", mirrored=False, **kw)
+    assert not plain.mirrored and not plain.loss.mirrored
+    assert not make_search("pepper", mirrored=True, **kw).mirrored  # the thesis's draws every rollout

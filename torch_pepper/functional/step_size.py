@@ -91,17 +91,18 @@ def mean_step_null(phi: Tensor, Q: Tensor, rollouts: int, pairing: Tensor | None
 
 
 def mirrored_pairing(idx: Tensor, drawn: int) -> Tensor:
-    """The :func:`mean_step_null` pairing of rollouts drawn as mirrored pairs, rollout ``h`` and
-    ``h + drawn / 2`` from one draw (``Theta_h = M + X``, ``Theta_{h + drawn/2} = M - X``),
-    of which the kept ones are ``idx`` ``(*B, k)`` -> ``(*B, drawn / 2, k)``.
+    """The :func:`mean_step_null` pairing of ``drawn`` rollouts drawn as mirrored pairs: with
+    ``m = ceil(drawn / 2)`` draws, rollout ``i < m`` is ``M + X_i`` and rollout ``m + i`` is
+    ``M - X_i`` (an odd ``drawn`` leaves the last draw unpaired), of which the kept ones are
+    ``idx`` ``(*B, k)`` -> ``(*B, m, k)``.
 
     >>> mirrored_pairing(torch.tensor([3, 0, 1]), 4).tolist()  # rollouts 1 and 3 are one pair
     [[0.0, 1.0, 0.0], [-1.0, 0.0, 1.0]]
     """
-    half = drawn // 2
-    sign = torch.where(idx >= half, -1.0, 1.0).double()  # (*B, k)
-    member = torch.nn.functional.one_hot(idx % half, half).transpose(-1, -2).bool()  # (*B, half, k)
-    return torch.where(member, sign.unsqueeze(-2), torch.zeros((), dtype=torch.float64))
+    m = (drawn + 1) // 2
+    sign = torch.where(idx >= m, -1.0, 1.0).double()  # (*B, k)
+    member = torch.nn.functional.one_hot(torch.where(idx >= m, idx - m, idx), m).transpose(-1, -2).bool()
+    return torch.where(member, sign.unsqueeze(-2), torch.zeros((), dtype=torch.float64))  # (*B, m, k)
 
 
 def whitened_mean_step(dM: Tensor, W: Tensor, D: Tensor, V: Tensor, *, scale: Tensor | None = None,

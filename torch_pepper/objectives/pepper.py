@@ -41,7 +41,7 @@ class PePPERLoss(_EMLoss):
     update the exploration ``W W^T + D`` is scaled up where the path is longer than under
     random selection (the steps go one way) and down where it is shorter (they cancel).
     ``None`` (the default): EM alone. ``mirrored=True`` tells it that the batch's rollouts
-    come in mirrored pairs, rows ``h`` and ``h + H / 2`` drawn as ``M +- X``
+    come in mirrored pairs, rows ``h`` and ``h + ceil(H / 2)`` drawn as ``M +- X``
     (:class:`~torch_pepper.search.EMSearch` with ``mirrored=True`` draws them so), whose
     mean steps have their own null (:func:`~torch_pepper.functional.mirrored_pairing`).
 
@@ -163,11 +163,7 @@ class PePPERLoss(_EMLoss):
         """CSA: ``W, D`` scaled by the path's verdict on the mean step ``dM``, and the new path."""
         k = batch.rollout_weight.shape[-1]
         if self.mirrored:
-            drawn = batch.returns.shape[-1]
-            if drawn % 2:
-                raise ValueError(f"mirrored=True needs an even number of rollouts, mirrored pairs h and h + H/2; "
-                                 f"the batch has H={drawn}")
-            V = F.mean_step_null(batch.phi, batch.Q, k, F.mirrored_pairing(batch.idx, drawn))
+            V = F.mean_step_null(batch.phi, batch.Q, k, F.mirrored_pairing(batch.idx, batch.returns.shape[-1]))
             scale = torch.linalg.eigvalsh(F.mean_step_null(batch.phi, batch.Q, k))[..., -1]
             Z = F.whitened_mean_step(dM, W_old, D_old, V, scale=scale, generator=self.generator)
         else:

@@ -19,18 +19,15 @@ class EMSearch(Search):
         loss: the matching :class:`~torch_pepper.PePPERLoss` / :class:`~torch_pepper.PoWERLoss`.
         rollouts: ``H`` per iteration.
         generator: draws the exploration.
-        mirrored: draw ``H / 2`` explorations and play each twice, ``Theta = M +- X``
-            (mirrored sampling, Brockhoff et al. 2010): rollout ``h + H / 2`` is rollout
-            ``h`` mirrored through the mean. Every rollout keeps its distribution; within a
-            pair the linear part of the return's noise cancels from the mean step. ``H``
-            must be even; pass the loss ``mirrored=True`` as well where it uses the pairs
-            (:class:`~torch_pepper.PePPERLoss`'s step-size adaptation).
+        mirrored: draw ``m = ceil(H / 2)`` explorations and play each twice, ``Theta = M +- X``
+            (mirrored sampling, Brockhoff et al. 2010): rollout ``m + i`` is rollout ``i``
+            mirrored through the mean (an odd ``H`` plays the last draw once). Every rollout
+            keeps its distribution; within a pair the part of the returns linear in the
+            exploration cancels from the mean step. Pass the loss ``mirrored=True`` as well
+            where it uses the pairs (:class:`~torch_pepper.PePPERLoss`'s step-size adaptation).
     """
 
     def __init__(self, policy, loss, *, rollouts: int, generator: torch.Generator, mirrored: bool = False) -> None:
-        if mirrored and int(rollouts) % 2:
-            raise ValueError(f"mirrored sampling plays each draw twice (M + X, M - X): rollouts H must be even, "
-                             f"got {rollouts}")
         self.policy, self.loss, self.rollouts, self.generator = policy, loss, int(rollouts), generator
         self.mirrored = bool(mirrored)
 
@@ -38,9 +35,10 @@ class EMSearch(Search):
         with torch.no_grad():
             if not self.mirrored:
                 return self.policy.sample_theta(self.rollouts, self.generator)
-            theta = self.policy.sample_theta(self.rollouts // 2, self.generator)  # (*B, H/2, d, p)
+            m = (self.rollouts + 1) // 2
+            theta = self.policy.sample_theta(m, self.generator)  # (*B, m, d, p)
             mean = self.policy.M.detach().unsqueeze(-3)
-            return torch.cat([theta, 2 * mean - theta], dim=-3)
+            return torch.cat([theta, 2 * mean - theta[..., : self.rollouts - m, :, :]], dim=-3)
 
     def tell(self, td: TensorDictBase):
         return self.loss.em_step(td)

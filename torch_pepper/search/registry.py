@@ -28,8 +28,8 @@ __all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ADAPTIVE_MIRRORED", "COMPARIS
 #: ``pepper-adaptive`` (beyond the thesis; measured in docs/peers.md): the run's PePPER (its
 #: ``latent_dim``, diagonal noise) with REPS weighting of all rollouts under this KL bound
 #: (credited as the task says, :attr:`SearchSettings.credit`), the exploration measured from
-#: the old mean (:data:`ADAPTIVE_CENTRE`), and cumulative step-size adaptation of the
-#: exploration (:attr:`SearchSettings.step_size`).
+#: the old mean (:data:`ADAPTIVE_CENTRE`), mirrored rollouts (:data:`ADAPTIVE_MIRRORED`) and
+#: cumulative step-size adaptation of the exploration (:attr:`SearchSettings.step_size`).
 ADAPTIVE_EPSILON = 1.0
 #: The old mean's share of the point ``pepper-adaptive`` measures its exploration from
 #: (:attr:`SearchSettings.exploration_centre`): 1, the mean the rollouts were drawn around, as
@@ -38,8 +38,12 @@ ADAPTIVE_EPSILON = 1.0
 #: exploration -- which is what the step-size adaptation presumes: it then alone decides
 #: when the exploration narrows. 0.5 was the default before (docs/peers.md).
 ADAPTIVE_CENTRE = 1.0
-#: Whether ``pepper-adaptive`` draws mirrored pairs (:attr:`SearchSettings.mirrored`).
-ADAPTIVE_MIRRORED = False
+#: Whether ``pepper-adaptive`` draws its rollouts in mirrored pairs ``M +- X``
+#: (:attr:`SearchSettings.mirrored`): within a pair the part of the returns linear in the
+#: exploration cancels from the weighted mean step, so the same rollouts move the mean with
+#: less noise; CSA then measures the pairs' steps against their own null
+#: (:func:`~torch_pepper.functional.mirrored_pairing`). Measured in docs/peers.md.
+ADAPTIVE_MIRRORED = True
 
 
 @dataclass(frozen=True)
@@ -103,7 +107,8 @@ def _pepper(s: SearchSettings, *, noise: str) -> Search:
 
 def _pepper_adaptive(s: SearchSettings) -> Search:
     """PePPER (diagonal) with REPS weighting (:data:`ADAPTIVE_EPSILON`, the task's credit), the
-    exploration measured from ``s.exploration_centre`` (:data:`ADAPTIVE_CENTRE` by default) and
+    exploration measured from ``s.exploration_centre`` (:data:`ADAPTIVE_CENTRE` by default),
+    mirrored rollouts if ``s.mirrored`` (:data:`ADAPTIVE_MIRRORED` by default) and
     ``s.step_size`` (CSA by default); ignores ``elites`` and ``temperature``."""
     g = _generator(s)
     centre = ADAPTIVE_CENTRE if s.exploration_centre is None else s.exploration_centre
