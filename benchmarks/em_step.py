@@ -6,8 +6,9 @@ Reports, in one process on one thread:
 - the update's arithmetic (flops counted from the shapes) against this machine's measured
   matmul throughput: how far the update is from the arithmetic limit;
 - ``pepper-adaptive``'s update (REPS with feature credit over all 50 rollouts: one REPS
-  temperature per learner and step, found by bisection; cumulative step-size adaptation)
-  against the top-k one, and against the same update without the step-size adaptation;
+  temperature per learner and step, found by bisection; cumulative step-size adaptation
+  with the null of mirrored pairs) against the top-k one, against the same update without
+  the step-size adaptation, and with the null of independent rollouts;
 - the same update under a binding step control (``kl_bound`` and ``entropy_loss`` so tight
   that every learner's share of the old distribution is found by bisection, the worst case)
   against the plain ``pepper-adaptive`` one.
@@ -96,19 +97,21 @@ def main() -> None:
             one.load_state_dict(st)
             loss.em_step(tdb)
 
-    def adaptive(step_size="csa"):
+    def adaptive(step_size="csa", mirrored=True):
         pol.load_state_dict(state)
-        PePPERLoss(pol, weighting="reps", credit="features", exploration_centre=0.5, step_size=step_size).em_step(td)
+        PePPERLoss(pol, weighting="reps", credit="features", exploration_centre=1.0, step_size=step_size,
+                   mirrored=mirrored).em_step(td)
 
     def bounded():
         pol.load_state_dict(state)
-        PePPERLoss(pol, weighting="reps", credit="features", exploration_centre=0.5, kl_bound=1e-3,
+        PePPERLoss(pol, weighting="reps", credit="features", exploration_centre=1.0, kl_bound=1e-3,
                    entropy_loss=1e-3).em_step(td)  # the bounds replace CSA (one step control)
 
     credit = feature_credit(td["next", "reward"][..., 0], phi).transpose(-1, -2)  # (B, T, H)
     t_batch = timeit(batched, args.repeat, sync)
     t_adaptive = timeit(adaptive, args.repeat, sync)
     t_no_csa = timeit(lambda: adaptive(None), args.repeat, sync)
+    t_independent = timeit(lambda: adaptive(mirrored=False), args.repeat, sync)
     t_reps = timeit(lambda: reps_weights(credit, 1.0), args.repeat, sync)
     t_bounded = timeit(bounded, args.repeat, sync)
     t_loop = timeit(loop, max(2, args.repeat // 3), sync)
@@ -128,6 +131,8 @@ def main() -> None:
           f"{em_flops(k=H) / peak * 1e3:.2f} ms limit for its {H} rollouts); of it the {B} x {T} "
           f"REPS temperatures {t_reps * 1e3:.2f} ms")
     print(f"  without CSA          {t_no_csa * 1e3:8.2f} ms   (CSA costs {t_adaptive / t_no_csa:.2f}x)")
+    print(f"  independent rollouts {t_independent * 1e3:8.2f} ms   (the mirrored pairs' null costs "
+          f"{t_adaptive / t_independent:.2f}x)")
     print(f"bounded adaptive step  {t_bounded * 1e3:8.2f} ms   ({t_bounded / t_no_csa:.2f}x the step without CSA, "
           f"every learner's KL bound binding)")
 
