@@ -139,8 +139,9 @@ def test_mirrored_pairs_have_their_own_null_and_their_whitened_step_is_standard_
     g = torch.Generator().manual_seed(4)
     L, k = 4000, 4
     dM, W, D, phi, Q, pairing = mirrored_steps(L, k, 6, 2, 3, 1, g)
-    V = F.mean_step_null(phi, Q, 2 * k, pairing)
-    scale = torch.linalg.eigvalsh(F.mean_step_null(phi, Q, 2 * k))[..., -1]
+    V, scale = F.mirrored_mean_step_null(phi, Q, 2 * k, pairing)
+    assert torch.equal(V, F.mean_step_null(phi, Q, 2 * k, pairing))
+    assert torch.equal(scale, torch.linalg.eigvalsh(F.mean_step_null(phi, Q, 2 * k))[..., -1])
     Z = F.whitened_mean_step(dM, W, D, V, scale=scale).reshape(L, -1)
     assert Z.mean(0).abs().max() < 0.06
     assert (Z.T @ Z / L - torch.eye(6, dtype=F64)).abs().max() < 0.1
@@ -156,8 +157,7 @@ def test_where_both_rollouts_of_every_pair_weigh_the_same_the_step_is_drawn_from
     L, k = 4000, 3
     dM, W, D, phi, Q, pairing = mirrored_steps(L, k, 5, 2, 2, 1, g, tied=True)
     assert dM.abs().max() < 1e-12  # tied pairs cannot move the mean
-    V = F.mean_step_null(phi, Q, 2 * k, pairing)
-    scale = torch.linalg.eigvalsh(F.mean_step_null(phi, Q, 2 * k))[..., -1]
+    V, scale = F.mirrored_mean_step_null(phi, Q, 2 * k, pairing)
     assert (torch.linalg.eigvalsh(V)[..., -1] < 1e-20 * scale).all()
     Z = F.whitened_mean_step(dM, W, D, V, scale=scale, generator=torch.Generator().manual_seed(0)).reshape(L, -1)
     assert torch.isfinite(Z).all()

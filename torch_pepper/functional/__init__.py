@@ -67,7 +67,8 @@ from .power import (
     power_joint_update,
 )
 from .reps import reps_kl, reps_temperature, reps_weights
-from .step_size import csa_constants, csa_step, mean_step_null, mirrored_pairing, symmetric_power, whitened_mean_step
+from .step_size import (csa_constants, csa_step, mean_step_null, mirrored_mean_step_null, mirrored_pairing,
+                        symmetric_power, whitened_mean_step)
 from .trust_region import (
     EMMoments,
     em_moments,

@@ -19,7 +19,7 @@ the columns of ``Theta`` and the same formula holds.
 Mirrored rollouts (``Theta = M +- X_i``, one draw for two rollouts: the mean step's share of
 the exploration then cancels wherever both rollouts of a pair weigh the same) move the mean
 by ``sum_i X_i G_i B^-1`` with ``G_i = B_h - B_h'``, so ``V = B^-1 (sum_i G_i G_i) B^-1``
-(:func:`mirrored_pairing`). Where both rollouts of every pair weigh the same ``V`` vanishes
+(:func:`mirrored_pairing`, :func:`mirrored_mean_step_null`). Where both rollouts of every pair weigh the same ``V`` vanishes
 and so does the step: that direction is uninformative, and :func:`whitened_mean_step` draws
 its entries from the null.
 
@@ -46,7 +46,7 @@ from torch import Tensor
 
 from .pepper import feature_weights
 
-__all__ = ["symmetric_power", "mean_step_null", "mirrored_pairing", "whitened_mean_step", "csa_constants", "csa_step"]
+__all__ = ["symmetric_power", "mean_step_null", "mirrored_mean_step_null", "mirrored_pairing", "whitened_mean_step", "csa_constants", "csa_step"]
 
 #: Eigenvalues below this share of the largest are raised to it in :func:`symmetric_power`:
 #: a direction the null barely moves in (collinear features) is not amplified without bound.
@@ -67,6 +67,20 @@ def symmetric_power(X: Tensor, power: float) -> Tensor:
     return (V * lam.pow(power).unsqueeze(-2)) @ V.transpose(-1, -2)
 
 
+def _rollout_shares(phi: Tensor, Q: Tensor, rollouts: int) -> tuple[Tensor, Tensor]:
+    """``B_h`` ``(*B, k, p, p)`` and ``B^-1`` ``(*B, p, p)``, float64."""
+    w, _ = feature_weights(Q, phi)
+    phi, w = phi.double(), w.double()
+    per = phi.unflatten(-2, (rollouts, -1))  # (*B, k, T, p)
+    Bh = per.transpose(-1, -2) @ (w.unflatten(-1, (rollouts, -1)).unsqueeze(-1) * per)  # (*B, k, p, p)
+    return Bh, symmetric_power(Bh.sum(-3), -1.0)
+
+
+def _null(Bh: Tensor, Binv: Tensor, pairing: Tensor | None) -> Tensor:
+    G = Bh if pairing is None else torch.einsum("...ih,...hpq->...ipq", pairing.double(), Bh)
+    return Binv @ (G @ G).sum(-3) @ Binv
+
+
 def mean_step_null(phi: Tensor, Q: Tensor, rollouts: int, pairing: Tensor | None = None) -> Tensor:
     """``V = B^-1 (sum_i G_i G_i) B^-1`` ``(*B, p, p)``, float64: the mean step's covariance
     across feature columns under random selection (see the module's text).
@@ -81,13 +95,15 @@ def mean_step_null(phi: Tensor, Q: Tensor, rollouts: int, pairing: Tensor | None
         pairing: ``(*B, m, rollouts)`` or None (independent rollouts): row ``i`` holds the sign
             (+1, -1; 0 elsewhere) with which each rollout carries the ``i``-th independent draw.
     """
-    w, _ = feature_weights(Q, phi)
-    phi, w = phi.double(), w.double()
-    per = phi.unflatten(-2, (rollouts, -1))  # (*B, k, T, p)
-    Bh = per.transpose(-1, -2) @ (w.unflatten(-1, (rollouts, -1)).unsqueeze(-1) * per)  # (*B, k, p, p)
-    G = Bh if pairing is None else torch.einsum("...ih,...hpq->...ipq", pairing.double(), Bh)
-    Binv = symmetric_power(Bh.sum(-3), -1.0)
-    return Binv @ (G @ G).sum(-3) @ Binv
+    return _null(*_rollout_shares(phi, Q, rollouts), pairing)
+
+
+def mirrored_mean_step_null(phi: Tensor, Q: Tensor, rollouts: int, pairing: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`mean_step_null` of mirrored rollouts and, from the same ``B_h``, the largest
+    eigenvalue of the independent rollouts' null ``(*B,)``: the ``scale`` that
+    :func:`whitened_mean_step` judges the mirrored null's directions by."""
+    Bh, Binv = _rollout_shares(phi, Q, rollouts)
+    return _null(Bh, Binv, pairing), torch.linalg.eigvalsh(_null(Bh, Binv, None))[..., -1]
 
 
 def mirrored_pairing(idx: Tensor, drawn: int) -> Tensor:

@@ -163,8 +163,8 @@ class PePPERLoss(_EMLoss):
         """CSA: ``W, D`` scaled by the path's verdict on the mean step ``dM``, and the new path."""
         k = batch.rollout_weight.shape[-1]
         if self.mirrored:
-            V = F.mean_step_null(batch.phi, batch.Q, k, F.mirrored_pairing(batch.idx, batch.returns.shape[-1]))
-            scale = torch.linalg.eigvalsh(F.mean_step_null(batch.phi, batch.Q, k))[..., -1]
+            pairing = F.mirrored_pairing(batch.idx, batch.returns.shape[-1])
+            V, scale = F.mirrored_mean_step_null(batch.phi, batch.Q, k, pairing)
             Z = F.whitened_mean_step(dM, W_old, D_old, V, scale=scale, generator=self.generator)
         else:
             Z = F.whitened_mean_step(dM, W_old, D_old, F.mean_step_null(batch.phi, batch.Q, k))
