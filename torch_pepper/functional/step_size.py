@@ -19,9 +19,9 @@ the columns of ``Theta`` and the same formula holds.
 Mirrored rollouts (``Theta = M +- X_i``, one draw for two rollouts: the mean step's share of
 the exploration then cancels wherever both rollouts of a pair weigh the same) move the mean
 by ``sum_i X_i G_i B^-1`` with ``G_i = B_h - B_h'``, so ``V = B^-1 (sum_i G_i G_i) B^-1``
-(:func:`mirrored_pairing`, :func:`mirrored_mean_step_null`). Where both rollouts of every pair weigh the same ``V`` vanishes
-and so does the step: that direction is uninformative, and :func:`whitened_mean_step` draws
-its entries from the null.
+(:func:`mirrored_pairing`, :func:`mirrored_mean_step_null`). Where both rollouts of every
+pair weigh the same, ``V`` vanishes and so does the step: that direction is uninformative,
+and :func:`whitened_mean_step` draws its entries from the null.
 
 The path and the factor (:func:`csa_step`), in ``m = d p`` dimensions with ``mu_eff`` the
 rollouts' effective number: ``c = (mu_eff + 2) / (m + mu_eff + 5)``,
@@ -46,7 +46,8 @@ from torch import Tensor
 
 from .pepper import feature_weights
 
-__all__ = ["symmetric_power", "mean_step_null", "mirrored_mean_step_null", "mirrored_pairing", "whitened_mean_step", "csa_constants", "csa_step"]
+__all__ = ["symmetric_power", "mean_step_null", "mirrored_mean_step_null", "mirrored_pairing", "whitened_mean_step",
+           "csa_constants", "csa_step"]
 
 #: Eigenvalues below this share of the largest are raised to it in :func:`symmetric_power`:
 #: a direction the null barely moves in (collinear features) is not amplified without bound.
@@ -131,7 +132,8 @@ def whitened_mean_step(dM: Tensor, W: Tensor, D: Tensor, V: Tensor, *, scale: Te
     direction where both rollouts of every pair weigh the same: there the mean cannot move),
     a direction whose eigenvalue is below that share of ``scale`` tells nothing: its
     entries are drawn from the null itself (``generator``), so that it neither lengthens nor
-    shortens the evolution path.
+    shortens the evolution path. The draw is made at every call, so that the generator's
+    stream does not depend on the data.
 
     Args:
         dM: ``(*B, d, p)``; W: ``(*B, d, n)``; D: ``(*B, d)`` or ``(*B, 1)``; V: ``(*B, p, p)``

@@ -22,8 +22,8 @@ from .em import EMSearch, PePPERSearch
 from .pi2 import PI2Search
 from .pibb import PIBBSearch
 
-__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ADAPTIVE_MIRRORED", "COMPARISON", "PI2_COVARIANCES", "PI2_CREDITS", "REGISTRY",
-           "Algorithm", "make_search"]
+__all__ = ["ADAPTIVE_CENTRE", "ADAPTIVE_EPSILON", "ADAPTIVE_MIRRORED", "COMPARISON", "PI2_COVARIANCES", "PI2_CREDITS",
+           "REGISTRY", "Algorithm", "make_search"]
 
 #: ``pepper-adaptive`` (beyond the thesis; measured in docs/peers.md): the run's PePPER (its
 #: ``latent_dim``, diagonal noise) with REPS weighting of all rollouts under this KL bound
