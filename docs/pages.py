@@ -217,8 +217,16 @@ def _halfcheetah(e: dict, rollouts: int) -> str:
             f"({', '.join(f'{x:.0f}' for x in fin)}), last 10 iterations {statistics.fmean(e['return_mean'][-10:]):.0f}")
 
 
+def _swimmer(e: dict, rollouts: int) -> str:
+    fin = e["final"]["return"]
+    return (f"{_at(e, 'return_mean', 5):.0f} after 5 iterations, {statistics.fmean(fin):.0f} +- "
+            f"{statistics.stdev(fin):.0f} after {e['checkpoints'][-1]} ({sum(x >= 325 for x in fin)} of {len(fin)} "
+            f"trials at 325 or more)")
+
+
 REACHER = ["pepper-adaptive", "pepper", "cmaes", "ars"]
 HALFCHEETAH = ["pepper-adaptive", "pepper", "cmaes"]
+SWIMMER = ["pepper-adaptive", "sep-cmaes", "cmaes", "ars"]
 
 
 def t_nao_adaptive() -> str:
@@ -286,6 +294,7 @@ TABLES = {
     "ip": t_ip,
     "reacher": lambda: _gym_runs("reacher", REACHER, _reacher),
     "halfcheetah": lambda: _gym_runs("hc", HALFCHEETAH, _halfcheetah),
+    "swimmer": lambda: _gym_runs("swimmer", SWIMMER, _swimmer),
     "reacher-eval": lambda: _stored("reacher_eval"),
     "nao-adaptive": t_nao_adaptive,
 }
