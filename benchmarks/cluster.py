@@ -51,8 +51,8 @@ def timed(call, draws: list[torch.Tensor]) -> tuple[float, float, list]:
 
 def nao(rollouts: int, repeats: int, trials: int):
     """The draws and ``make(kind, workers) -> (call, close)`` of the NAO episodes."""
-    from torch_pepper.envs.nao import NaoRolloutPool
-    from torch_pepper.envs.nao.ray_pool import NaoRayPool
+    from torch_pepper.rollouts.nao import NaoRolloutPool
+    from torch_pepper.rollouts.nao import NaoRayPool
 
     g = torch.Generator().manual_seed(0)
     draws = [0.1 * torch.randn(rollouts, 26, 2, generator=g) for _ in range(repeats)]
@@ -69,10 +69,10 @@ def halfcheetah(rollouts: int, repeats: int, trials: int):
     os.environ.setdefault("MUJOCO_GL", "egl")
     from torch_pepper.envs import GymFactory
     from torch_pepper.envs.feature_transforms import with_features
-    from torch_pepper.envs.player_pool import PlayerPool
-    from torch_pepper.envs.ray_player_pool import RayPlayerPool
-    from torch_pepper.envs.env_episodes import EnvEpisodes
-    from torch_pepper.envs.building import FeaturedEnvPlayers
+    from torch_pepper.pools.players import PlayerPool
+    from torch_pepper.pools.ray_players import RayPlayerPool
+    from torch_pepper.rollouts.env_episodes import EnvEpisodes
+    from torch_pepper.rollouts.setup import FeaturedEnvPlayers
 
     T, transform = 1000, dict(max_steps=None, num_features=None, observation_keys=None)
     players = FeaturedEnvPlayers(GymFactory("HalfCheetah-v5"), "observation", transform, T)

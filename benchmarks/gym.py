@@ -9,9 +9,9 @@ with observation features ``[(s - loc) / scale, 1]`` and actions clipped to the 
 for ``steps`` steps (HalfCheetah never ends early):
 
 - ``plain``: ``gymnasium.make_vec(..., vectorization_mode="sync")`` and a numpy loop.
-- ``train``: one :class:`torch_pepper.envs.env_episodes.EnvEpisodes` call, the whole of ``train``'s
+- ``train``: one :class:`torch_pepper.rollouts.env_episodes.EnvEpisodes` call, the whole of ``train``'s
   per-iteration sampling: torchrl's ``GymWrapper`` and transforms reset the copies, and the
-  steps go to Gymnasium's vector env directly (:mod:`torch_pepper.envs.gym_steps`).
+  steps go to Gymnasium's vector env directly (:mod:`torch_pepper.rollouts.gym_steps`).
 - ``train, torchrl steps``: the same call with every step through torchrl's ``GymWrapper``
   and transforms (``step_and_maybe_reset``), the loop the direct steps replace.
 - ``train iteration``: a whole ``train`` iteration (sampling, the EM update, and the
@@ -68,7 +68,7 @@ def plain_loop(env_id: str, theta: np.ndarray, loc, scale, steps: int, seed: int
 def train_sampling(env_id: str, theta: torch.Tensor, loc, scale, steps: int, seed: int, direct: bool = True) -> float:
     from torch_pepper.envs import GymFactory
     from torch_pepper.envs.feature_transforms import with_features
-    from torch_pepper.envs.env_episodes import EnvEpisodes
+    from torch_pepper.rollouts.env_episodes import EnvEpisodes
 
     n = theta.shape[0]
     env = with_features(GymFactory(env_id)(num_envs=n), "observation")

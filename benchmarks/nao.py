@@ -32,7 +32,8 @@ import time
 
 import torch
 
-from torch_pepper.envs.nao import NaoOneLegEnv, NaoRolloutPool, NaoSimSettings, import_pybullet
+from torch_pepper.envs.nao import NaoOneLegEnv, NaoSimSettings, import_pybullet
+from torch_pepper.rollouts.nao import NaoRolloutPool
 
 
 def _spin(n: int) -> float:

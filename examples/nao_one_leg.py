@@ -19,7 +19,8 @@ from pathlib import Path
 import torch
 
 from torch_pepper import PePPERLoss, PePPERPolicy
-from torch_pepper.envs.nao import NUM_FEATURES, NaoOneLegEnv, NaoRolloutPool, succeeded
+from torch_pepper.envs.nao import NUM_FEATURES, NaoOneLegEnv, succeeded
+from torch_pepper.rollouts.nao import NaoRolloutPool
 from torch_pepper.plotting.nao import save_pose_grid
 from torch_pepper.tasks import TASKS
 

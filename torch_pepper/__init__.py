@@ -20,8 +20,8 @@ _EXPORTS = {
     "PePPERLoss": ".objectives",
     "PoWERLoss": ".objectives",
     "train": ".experiment.train",
-    "load_policy": ".envs.saved_policy",
-    "split_episodes": ".envs.episode_split",
+    "load_policy": ".playback.saved_policy",
+    "split_episodes": ".rollouts.episode_split",
 }
 
 __all__ = ["functional", *_EXPORTS]

@@ -1,8 +1,8 @@
 """Where a run goes besides this machine: the ``--cluster`` addresses of a Ray cluster
 (:func:`check_cluster`) and the connection to one (:func:`connect`). The standard library
 only until a connection is made, so the command line can check ``--cluster`` at once; the
-pools that use it are :class:`~torch_pepper.experiment.ray_pool.RayPool` and
-:class:`~torch_pepper.envs.nao.ray_pool.NaoRayPool`."""
+pools that use it are :class:`~torch_pepper.pools.ray.RayPool` and
+:class:`~torch_pepper.rollouts.nao.NaoRayPool`."""
 
 from __future__ import annotations
 

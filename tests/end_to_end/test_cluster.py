@@ -18,8 +18,8 @@ from ray.cluster_utils import Cluster  # noqa: E402
 from tests.helpers import strip_seconds  # noqa: E402
 from torch_pepper import train  # noqa: E402
 from torch_pepper.envs import GymFactory  # noqa: E402
-from torch_pepper.envs.nao import NaoRolloutPool  # noqa: E402
-from torch_pepper.envs.nao.ray_pool import NaoRayPool  # noqa: E402
+from torch_pepper.rollouts.nao import NaoRolloutPool  # noqa: E402
+from torch_pepper.rollouts.nao import NaoRayPool  # noqa: E402
 from torch_pepper.experiment import RunConfig, run_task  # noqa: E402
 from torch_pepper.tasks.arm import FinalMeans, make_task  # noqa: E402
 

@@ -26,7 +26,7 @@ from tests.helpers import (
 from torch_pepper.envs.nao import (
     NaoRolloutPool,
 )
-from torch_pepper.envs.player_pool import PlayerPool
+from torch_pepper.pools.players import PlayerPool
 from torch_pepper.experiment import IterationHook, RunConfig, run_task, storage
 from torch_pepper.tasks import TASKS
 from torch_pepper.tasks import arm as arm_task

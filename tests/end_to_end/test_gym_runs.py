@@ -104,7 +104,7 @@ def test_frames_and_play_replay_the_best_trials_final_episode(tmp_path, capsys):
     from PIL import Image
 
     from torch_pepper import load_policy
-    from torch_pepper.envs.playback import play_episodes
+    from torch_pepper.playback.play import play_episodes
     from torch_pepper.tasks.gym import draw_frames
 
     out = tmp_path / "pendulum"
@@ -188,7 +188,7 @@ def test_time_features_take_the_episode_length_of_an_env_without_a_time_limit_fr
 
 
 def test_the_evaluation_is_the_mean_over_its_episodes(tmp_path):
-    from torch_pepper.envs.playback import play_episodes
+    from torch_pepper.playback.play import play_episodes
 
     res = train(GymFactory("Pendulum-v1"), "pepper", "observation", iterations=2, rollouts=4, max_steps=20,
                 eval_episodes=3, out=tmp_path, progress=False)

@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 import torch
 
+from torch_pepper.rollouts.nao import NaoRolloutPool
 from torch_pepper.envs.nao import (
     IGNORED_ACTION_DIM,
     JOINT_NAMES,
     NUM_STEPS,
     NaoOneLegEnv,
-    NaoRolloutPool,
     NaoSimSettings,
     actions_from_theta,
     import_pybullet,

@@ -23,7 +23,7 @@ from torch_pepper import (
 )
 from torch_pepper import functional as F
 from torch_pepper.envs import episodic_exploration
-from torch_pepper.envs.episode_split import split_episodes
+from torch_pepper.rollouts.episode_split import split_episodes
 from torch_pepper.functional.pepper import (
     excited_features,
 )

@@ -40,9 +40,9 @@ def play(args) -> int:
     stderr (exit 2: no saved policy, an unknown algorithm or trial, an env Gymnasium cannot make)."""
     import torch
 
-    from ..envs.rollouts import EnvSetupError
-    from ..envs.playback import play_episodes
-    from ..envs.saved_policy import load_policy
+    from ..rollouts.passes import EnvSetupError
+    from ..playback.play import play_episodes
+    from ..playback.saved_policy import load_policy
 
     torch.set_num_threads(1)
     try:

@@ -9,7 +9,7 @@ from typing import Any
 
 from torchrl.envs import EnvBase
 
-from .rollouts import EnvSetupError
+from .errors import EnvSetupError
 
 __all__ = ["GymFactory", "mujoco_warnings_as_python_warnings"]
 

@@ -2,7 +2,7 @@
 :class:`IterationHook`), a configuration (:class:`RunConfig`), the loop of one algorithm
 (:func:`run_algorithm`), a whole run with its results, checkpoints and resume
 (:class:`Run`, :func:`run_task`), in one process or in a pool of workers
-(:class:`~torch_pepper.experiment.pool.ProcessPool`), and :func:`train` for any TorchRL env.
+(:class:`~torch_pepper.pools.process.ProcessPool`), and :func:`train` for any TorchRL env.
 
 The modules, from the bottom up: ``config`` (settings), ``task`` (what a task offers),
 ``results`` (statistics, merge of trial ranges), ``storage`` (atomic files, checkpoints,

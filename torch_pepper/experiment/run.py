@@ -12,8 +12,8 @@ import torch
 from ..cluster import check_cluster
 from .config import RunConfig
 from .loop import run_algorithm
-from .pool import ProcessPool
-from .ray_pool import RayPool
+from ..pools.process import ProcessPool
+from ..pools.ray import RayPool
 from .results import config_dict
 from .storage import (
     Throttle,
@@ -187,7 +187,7 @@ def run_task(
     :meth:`IterationHook.merge`. The logger gets each algorithm's curves when it ends.
 
     ``cluster`` (``"ray"``, ``"auto"``, ``"ray://HOST:PORT"``) runs the same units as Ray
-    tasks on that cluster (:class:`~torch_pepper.experiment.ray_pool.RayPool`), split for
+    tasks on that cluster (:class:`~torch_pepper.pools.ray.RayPool`), split for
     its CPUs, with the same results as the local pool for the same split; it needs
     ``make_task`` as ``workers > 1`` does.
 

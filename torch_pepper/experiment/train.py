@@ -1,7 +1,7 @@
 """PePPER (and every other algorithm of the registry) on any TorchRL env: :func:`train`.
 
 The env is wrapped with the feature transforms (:mod:`torch_pepper.envs.feature_transforms`);
-:class:`~torch_pepper.envs.env_episodes.EnvEpisodes` plays a search's parameters ``Theta``
+:class:`~torch_pepper.rollouts.env_episodes.EnvEpisodes` plays a search's parameters ``Theta``
 (``(*B, H, d, p)``, one matrix per rollout) on it, one pass per env batch, and returns the
 aligned episodes ``[*B, H, T]`` with the steps after each episode's end masked
 (``("next", "done")``); the runner does the rest (iterations, evaluation of the mean policy,
@@ -22,7 +22,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.envs import EnvBase
 
-from ..envs.building import (
+from ..rollouts.setup import (
     FeaturedEnvPlayers,
     make_checked,
     takes_num_envs,
@@ -34,8 +34,8 @@ from ..envs.building import (
     probe_length,
 )
 from ..envs.feature_transforms import TimeFeatures, find_transform, statistics, with_features
-from ..envs.env_episodes import EnvEpisodes
-from ..envs.rollouts import EnvSetupError, action_dim, flat_batch
+from ..rollouts.env_episodes import EnvEpisodes
+from ..rollouts.passes import EnvSetupError, action_dim, flat_batch
 from ..functional import valid_mask
 from .config import RunConfig
 from .run import run_task
@@ -131,7 +131,7 @@ def train(
         the initial mean policy.
 
     Raises:
-        EnvSetupError: (a ``ValueError``, :mod:`torch_pepper.envs.rollouts`) the env cannot be
+        EnvSetupError: (a ``ValueError``, :mod:`torch_pepper.rollouts.passes`) the env cannot be
             trained on as given -- Gymnasium cannot make it, its actions are discrete, it has no
             time limit and ``max_steps`` is None, ... -- found before anything is written.
         FolderInUseError: (a ``RuntimeError``, :mod:`torch_pepper.experiment.storage`) another live run
@@ -192,8 +192,8 @@ def _check_spread(make_env: Callable[..., EnvBase], cluster: str | None) -> None
 
 def _pool(players: FeaturedEnvPlayers, workers: int, cluster: str | None):
     """The workers that play the rollouts: local processes, or Ray actors of ``cluster``."""
-    from ..envs.player_pool import PlayerPool
-    from ..envs.ray_player_pool import RayPlayerPool
+    from ..pools.players import PlayerPool
+    from ..pools.ray_players import RayPlayerPool
 
     if cluster is None:
         return PlayerPool(workers, players, label="train")

@@ -33,19 +33,19 @@ class TrainConfig:
         max_steps: ``T``; default the env's own time limit (a ``StepCounter`` or a Gymnasium
             ``max_episode_steps``), or with time features alone, for an env without one, the
             length of a probe episode of zero actions (with a warning; an env whose probe does
-            not end within :data:`~torch_pepper.envs.building.PROBE_STEPS` steps is refused).
+            not end within :data:`~torch_pepper.rollouts.setup.PROBE_STEPS` steps is refused).
             Episodes end at ``T`` or earlier, when the env says done.
         eval_episodes: episodes per evaluation of a mean policy; its return and length are
             their means.
         common_starts: common random numbers for envs with random starts: the rollouts of an
             iteration all start from one seed, a new one each iteration, and the evaluation's
             episodes from the same fixed seeds every time (a Gymnasium env under torchrl's
-            ``GymWrapper`` only; see :class:`~torch_pepper.envs.env_episodes.EnvEpisodes`).
+            ``GymWrapper`` only; see :class:`~torch_pepper.rollouts.env_episodes.EnvEpisodes`).
         num_features, observation_keys: of the feature transforms
             (:func:`~torch_pepper.envs.feature_transform`).
         latent_dim: PePPER's ``n``; default ``ceil(d / 2)``.
         init_variance: ``s0`` per parameter; default
-            :func:`~torch_pepper.envs.building.default_init_variance` (the first actions'
+            :func:`~torch_pepper.rollouts.setup.default_init_variance` (the first actions'
             standard deviation is a quarter of the action range).
         weighting: ``"reps"`` (default: episode-based REPS, KL bound 1, returns of any sign
             and scale, no setting to choose) or ``"topk"`` (the thesis's: the best rollouts

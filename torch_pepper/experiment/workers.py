@@ -7,7 +7,7 @@ main process, so the results equal a run with one process. Each worker checkpoin
 to ``out/checkpoint.<algo>.pt`` (``checkpoint.<algo>.<lo>-<hi>.pt`` for trials
 ``lo..hi-1``), which a resume continues; the main process gathers the finished entries, the
 task hook's state (:meth:`~torch_pepper.experiment.IterationHook.merge`) and the progress.
-The processes are a :class:`~torch_pepper.experiment.pool.ProcessPool`, which knows nothing
+The processes are a :class:`~torch_pepper.pools.process.ProcessPool`, which knows nothing
 of algorithms.
 """
 
@@ -27,8 +27,8 @@ __all__ = ["AlgorithmUnit", "RunRecord", "run_in_workers", "split_trials"]
 
 
 class Pool(Protocol):
-    """Where units run: :class:`~torch_pepper.experiment.pool.ProcessPool` (local processes)
-    or :class:`~torch_pepper.experiment.ray_pool.RayPool` (a Ray cluster)."""
+    """Where units run: :class:`~torch_pepper.pools.process.ProcessPool` (local processes)
+    or :class:`~torch_pepper.pools.ray.RayPool` (a Ray cluster)."""
 
     workers: int
 

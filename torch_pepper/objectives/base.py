@@ -14,7 +14,7 @@ from torchrl.objectives import LossModule
 
 from .. import functional as F
 from ..names import SPACES
-from ..envs.episode_split import check_episode_starts
+from ..rollouts.episode_split import check_episode_starts
 from ..functional.pepper import excited_features
 from ..modules.policies import THETA_KEY
 from .weighting import make_weighting
@@ -234,7 +234,7 @@ class _EMLoss(LossModule):
                 f"{int(several.sum())} of {several.numel()} rows of the batch hold more than one "
                 "complete episode (an episode ended by done, then another one also ended by done): "
                 "EM takes one episode per row (the steps after the first done are masked). Split the "
-                "batch into one episode per row with torch_pepper.envs.episode_split.split_episodes(td); a "
+                "batch into one episode per row with torch_pepper.rollouts.episode_split.split_episodes(td); a "
                 "collector with reset_at_each_iter=True and frames_per_batch = the env's batch numel "
                 "x T gives one episode per row when episodes do not end early"
             )
@@ -246,7 +246,7 @@ class _EMLoss(LossModule):
         batch, every row must have it True at step 0. The steps after the first
         ``("next", "done")`` of a row are masked out (a collector's auto-reset remainder of
         an episode that ended early); a row with a second complete episode is refused
-        (:func:`torch_pepper.envs.episode_split.split_episodes` makes one row per episode). Actions,
+        (:func:`torch_pepper.rollouts.episode_split.split_episodes` makes one row per episode). Actions,
         features, rewards and ``Theta`` are cast to the policy's dtype and device (a float64
         policy learns from float32 data at float64 precision; matching data is used as it is).
         """

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from ..envs.saved_policy import MeanPolicyActor, load_policy
+from ..playback.saved_policy import MeanPolicyActor, load_policy
 
 #: frames in ``frames.png``
 FRAMES = 8
@@ -51,7 +51,7 @@ def draw_frames(actor: MeanPolicyActor, path: Path, title: str, frames: int = FR
     """Replay the final evaluation episode of ``actor`` (a :func:`~torch_pepper.load_policy`
     actor of a Gymnasium env: the same seed, so the same return) and save ``frames`` rendered
     frames, evenly spread over the episode (all of them if it is shorter), as one strip."""
-    from ..envs.playback import play_episodes
+    from ..playback.play import play_episodes
     from ..plotting.nao import save_pose_grid
 
     (episode,) = play_episodes(actor.env, actor, episodes=1, seed=actor.seed)  # its length, to spread the frames

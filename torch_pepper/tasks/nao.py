@@ -39,7 +39,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from ..envs.nao import JOINT_NAMES, NUM_FEATURES, NaoOneLegEnv, NaoRolloutPool, NaoSimSettings, succeeded
+from ..envs.nao import JOINT_NAMES, NUM_FEATURES, NaoOneLegEnv, NaoSimSettings, succeeded
+from ..rollouts.nao import NaoRolloutPool
 from ..plotting.nao import FIRST_ITERATIONS, GRID_ITERATIONS, plot_pose_figures, plot_successes, success_counts
 from ..experiment import IterationHook, Task, run_task
 from ..experiment.storage import atomic_write_json
@@ -50,7 +51,7 @@ __all__ = ["NaoEpisodes", "PoseRecorder", "make_task", "metrics", "run", "succes
 class NaoEpisodes:
     """The task's env: ``episode(theta: (*B, H, 26, 2)) -> TensorDict [*B, H, T]``, any leading shape.
 
-    ``workers >= 2``: a :class:`~torch_pepper.envs.nao.NaoRolloutPool` of that many
+    ``workers >= 2``: a :class:`~torch_pepper.rollouts.nao.NaoRolloutPool` of that many
     processes; ``workers <= 1``: in this process (one :class:`NaoOneLegEnv` per batch
     size, cached). Both give bit-identical results.
 
@@ -62,7 +63,7 @@ class NaoEpisodes:
     Args:
         workers: worker processes (``<= 1``: none); with ``cluster``, Ray actors (at least 1).
         cluster: ``"ray"``, ``"auto"`` or ``"ray://HOST:PORT"``: the episodes on that Ray
-            cluster's actors (:class:`~torch_pepper.envs.nao.ray_pool.NaoRayPool`), laid out
+            cluster's actors (:class:`~torch_pepper.rollouts.nao.NaoRayPool`), laid out
             as over ``workers`` local processes.
         retries: how many times an ``episode`` call whose worker failed is re-run.
         settings: the simulator's :class:`~torch_pepper.envs.nao.NaoSimSettings`.
@@ -75,7 +76,7 @@ class NaoEpisodes:
         self.settings = NaoSimSettings() if settings is None else settings
         self.pool = None
         if cluster is not None:
-            from ..envs.nao.ray_pool import NaoRayPool
+            from ..rollouts.nao import NaoRayPool
 
             self.pool = NaoRayPool(cluster, max(self.workers, 1), settings=self.settings)
         elif self.workers >= 2:

@@ -4,7 +4,7 @@ One module per role: :mod:`.urdf` (the robot from the package's ``nao_facts.json
 :mod:`.model` (joints, features, theta -> actions, the scripted lift), :mod:`.settings`
 (:class:`NaoSimSettings`), :mod:`.sim` (pybullet physics and measurements, :class:`NaoSim`),
 :mod:`.reward` (the reward, the sole heights, the success rule), :mod:`.camera` (its pictures), :mod:`.env`
-(:class:`NaoOneLegEnv`) and :mod:`.pool` (:class:`NaoRolloutPool`). Importing this package
+(:class:`NaoOneLegEnv`); its worker pools are in :mod:`torch_pepper.rollouts.nao`. Importing this package
 does not import pybullet; building a :class:`NaoSim` does (without its banner).
 
 Action (26 joint-angle offsets, rad, from the standing posture)
@@ -81,7 +81,7 @@ Actions that are not all finite are refused with a ``ValueError`` (never sent to
 Batches: ``batch_size = [*B]`` (e.g. ``[H]`` or ``[trials, H]``) of independent robots,
 simulated one after another in the env's own pybullet client (each element's state is a
 saved pybullet state). :meth:`NaoOneLegEnv.episode` runs whole episodes from a parameter
-tensor; :class:`NaoRolloutPool` spreads them over worker processes and gives bit-identical
+tensor; :class:`~torch_pepper.rollouts.nao.NaoRolloutPool` spreads them over worker processes and gives bit-identical
 results.
 """
 
@@ -98,7 +98,6 @@ from .model import (
     scripted_lift_actions,
     scripted_lift_theta,
 )
-from .pool import NaoRolloutPool
 from .reward import LIFT_HEIGHT, SUCCESS_SECONDS, succeeded
 from .settings import NaoSimSettings
 from .loader import import_pybullet
@@ -112,7 +111,6 @@ __all__ = [
     "NUM_STEPS",
     "SUCCESS_SECONDS",
     "NaoOneLegEnv",
-    "NaoRolloutPool",
     "NaoSim",
     "NaoSimSettings",
     "actions_from_theta",

@@ -19,7 +19,7 @@ class NaoSimSettings:
     The defaults are the settings every result of ``torch-pepper nao`` was measured with
     (see :mod:`torch_pepper.envs.nao` for what each one does). Frozen and picklable: the
     same object is handed to :class:`~torch_pepper.envs.nao.NaoOneLegEnv` and, through
-    :class:`~torch_pepper.envs.nao.NaoRolloutPool`, to every worker process.
+    :class:`~torch_pepper.rollouts.nao.NaoRolloutPool`, to every worker process.
 
     >>> s = NaoSimSettings(hold_seconds=3.0)
     >>> s.n_move, s.n_hold, s.episode_steps

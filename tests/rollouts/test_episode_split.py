@@ -8,7 +8,7 @@ from tests.helpers import collect, small_policy
 from torch_pepper import (
     PePPERLoss,
 )
-from torch_pepper.envs.episode_split import split_episodes
+from torch_pepper.rollouts.episode_split import split_episodes
 
 torch.set_num_threads(1)
 

@@ -14,8 +14,8 @@ import torch
 from torch import Tensor
 from torchrl.envs import EnvBase, SerialEnv, StepCounter
 
-from .feature_transforms import ObservationFeatures, TimeFeatures, find_transform, with_features
-from .rollouts import EnvSetupError, PassPlayer, innermost
+from ..envs.feature_transforms import ObservationFeatures, TimeFeatures, find_transform, with_features
+from .passes import EnvSetupError, PassPlayer, innermost
 
 __all__ = ["ACTION_SPREAD", "PROBE_STEPS", "FeaturedEnvPlayers", "build_envs", "default_init_variance", "env_name", "episode_length",
            "make_checked", "mean_square_norm", "probe_length", "takes_num_envs"]
@@ -130,7 +130,7 @@ def build_envs(make_env: Callable[..., EnvBase], trials: int, rollouts: int) -> 
 
 @dataclass
 class FeaturedEnvPlayers:
-    """``build(m)`` of a worker pool (:mod:`torch_pepper.envs.player_pool`): a
+    """``build(m)`` of a worker pool (:mod:`torch_pepper.pools.players`): a
     :class:`PassPlayer` of ``make_env(num_envs=m)`` under the feature transform
     ``feature_transform(features, **transform)`` (:func:`with_features`); picklable where ``make_env`` is.
     """

@@ -6,9 +6,9 @@ import torch
 from torchrl.envs import PendulumEnv, RewardScaling, StepCounter, TransformedEnv
 
 from torch_pepper.envs import GymFactory, with_features
-from torch_pepper.envs.building import FeaturedEnvPlayers
-from torch_pepper.envs.gym_steps import direct_steps
-from torch_pepper.envs.rollouts import Pass
+from torch_pepper.rollouts.setup import FeaturedEnvPlayers
+from torch_pepper.rollouts.gym_steps import direct_steps
+from torch_pepper.rollouts.passes import Pass
 
 pytest.importorskip("gymnasium")  # the [gym] extra
 torch.set_num_threads(1)

@@ -14,8 +14,8 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from ..functional import valid_mask
 from ..modules.policies import THETA_KEY
-from .feature_transforms import RunningMoments, statistics
-from .rollouts import Pass, PassPlayer, flat_batch
+from ..envs.feature_transforms import RunningMoments, statistics
+from .passes import Pass, PassPlayer, flat_batch
 
 __all__ = ["EnvEpisodes"]
 
@@ -41,8 +41,8 @@ class EnvEpisodes:
             under torchrl's ``GymWrapper`` only). The rollouts of an iteration then differ
             only by their parameters, and the curves of the mean policy only by the policy.
         pool: instead of ``rollout_env`` (then None): a
-            :class:`~torch_pepper.envs.player_pool.PlayerPool` or
-            :class:`~torch_pepper.envs.ray_player_pool.RayPlayerPool` whose ``build(m)`` makes a
+            :class:`~torch_pepper.pools.players.PlayerPool` or
+            :class:`~torch_pepper.pools.ray_players.RayPlayerPool` whose ``build(m)`` makes a
             :class:`PassPlayer` of ``m`` rows of the same featured env. Each call's rollouts
             are one pass, worker ``k`` playing rows ``k m .. (k + 1) m - 1`` (``m = ceil(N / W)``)
             with the env seeded ``seed + passes + k m``: for an env that seeds its row ``i``

@@ -7,8 +7,8 @@ from torchrl.envs import PendulumEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torch_pepper.envs import GymFactory, with_features
-from torch_pepper.envs.env_episodes import EnvEpisodes
-from torch_pepper.envs.rollouts import EnvSetupError
+from torch_pepper.rollouts.env_episodes import EnvEpisodes
+from torch_pepper.rollouts.passes import EnvSetupError
 
 pytest.importorskip("gymnasium")  # the [gym] extra
 torch.set_num_threads(1)

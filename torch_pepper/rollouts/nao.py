@@ -1,9 +1,22 @@
-"""NaoRolloutPool: whole NAO episodes spread over worker processes that the pool owns.
+"""NAO episodes in other processes: :class:`NaoRolloutPool` (worker processes that the pool
+owns) and :class:`NaoRayPool` (Ray actors).
 
-The workers are a :class:`~torch_pepper.envs.player_pool.PlayerPool` (there: why not torchrl's
+The workers are a :class:`~torch_pepper.pools.players.PlayerPool` (there: why not torchrl's
 ``ParallelEnv``): each worker owns a one-robot :class:`~torch_pepper.envs.nao.NaoOneLegEnv` and
 runs whole episodes with its ``episode_from_actions``, one episode per message, taken from a
 queue.
+
+NaoRayPool keeps one simulator per Ray actor, alive between calls.
+
+The actors take the episodes from one queue, as the local pool's processes do, and an
+episode's result does not depend on which simulator ran it, so any number of actors gives the
+local pool's episodes bit for bit. An actor that dies (its process or its node) is replaced by
+a fresh one, which runs the dead one's episode again, with one warning naming it; the other
+actors' episodes are kept (:class:`~torch_pepper.pools.ray_players.RayPlayerPool`).
+
+Why actors and not torchrl's ``RayCollector``: a NAO episode is five movement steps and a
+hold that the simulator runs as one call (``episode_from_actions``); a collector would ship
+every step's TensorDict to the driver.
 """
 
 from __future__ import annotations
@@ -14,19 +27,20 @@ from functools import partial
 import torch
 from tensordict import TensorDict
 
-from ..player_pool import PlayerPool
-from .env import expand_theta
-from .model import NUM_STEPS, actions_from_theta
-from .settings import NaoSimSettings
+from ..pools.players import PlayerPool
+from ..pools.ray_players import RayPlayerPool
+from ..envs.nao.env import expand_theta
+from ..envs.nao.model import NUM_STEPS, actions_from_theta
+from ..envs.nao.settings import NaoSimSettings
 
-__all__ = ["NaoRolloutPool"]
+__all__ = ["NaoRayPool", "NaoRolloutPool"]
 
 
 class _Robots:
     """A worker's player: an env of ``m`` robots; ``player(actions (m, T, 26))`` -> TensorDict ``[m, T]``."""
 
     def __init__(self, m: int, settings: NaoSimSettings) -> None:
-        from .env import NaoOneLegEnv  # builds pybullet (banner-free) in the worker's process
+        from ..envs.nao.env import NaoOneLegEnv  # builds pybullet (banner-free) in the worker's process
 
         self.env = NaoOneLegEnv([m], settings=settings)
 
@@ -119,3 +133,28 @@ class NaoRolloutPool:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class NaoRayPool(NaoRolloutPool):
+    """:class:`NaoRolloutPool` on ``workers`` Ray actors of ``cluster`` (``"ray"``, ``"auto"``,
+    ``"ray://HOST:PORT"``; default ``workers``: the cluster's CPUs), ``retries`` replacements
+    of dead actors per call."""
+
+    def __init__(self, cluster: str, workers: int | None = None, *, settings: NaoSimSettings | None = None,
+                 retries: int = 3) -> None:
+        self.settings = _check_settings(settings)
+        self.players = RayPlayerPool(cluster, workers, partial(_Robots, settings=self.settings), label="NaoRayPool",
+                                     retries=retries)
+        self.workers = self.players.workers
+
+    @property
+    def worker_processes(self) -> list:
+        return []
+
+    @property
+    def worker_pids(self) -> list[int]:
+        return []
+
+    def kill_actor(self, i: int) -> None:
+        """End actor ``i`` at once, as a lost node would (for tests and drills)."""
+        self.players.kill_actor(i)

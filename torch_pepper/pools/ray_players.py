@@ -1,5 +1,5 @@
 """Players on the actors of a Ray cluster: :class:`RayPlayerPool`, with the call API of
-:class:`~torch_pepper.envs.player_pool.PlayerPool` (``play`` and ``play_each``; see there
+:class:`~torch_pepper.pools.players.PlayerPool` (``play`` and ``play_each``; see there
 for players and the two ways of handing out work)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import warnings
 from collections.abc import Callable
 from typing import Any
 
-from .player_pool import close_player
+from .players import close_player
 
 __all__ = ["RayPlayerPool"]
 

@@ -1,6 +1,6 @@
 """Players spread over workers: :class:`PlayerPool` (processes the pool owns); its twin on the
 actors of a Ray cluster, with the same call API, is
-:class:`~torch_pepper.envs.ray_player_pool.RayPlayerPool`.
+:class:`~torch_pepper.pools.ray_players.RayPlayerPool`.
 
 A *player* is what a worker keeps between calls: ``build(m)`` (a picklable callable, run in
 the worker) returns one for ``m`` rows, e.g. a simulator of ``m`` robots, and

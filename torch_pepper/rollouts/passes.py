@@ -1,7 +1,7 @@
 """Playing one parameter matrix per rollout on a torchrl env, one pass of its rows at a time:
 :class:`Pass`, :class:`PassPlayer` (the step loop; the workers' players are
-:class:`~torch_pepper.envs.building.FeaturedEnvPlayers`), and what they read off an env (:func:`action_dim`, :func:`flat_batch`, the action
-bounds, :class:`EnvSetupError`). :class:`~torch_pepper.envs.env_episodes.EnvEpisodes` splits
+:class:`~torch_pepper.rollouts.setup.FeaturedEnvPlayers`), and what they read off an env (:func:`action_dim`, :func:`flat_batch`, the action
+bounds, :class:`EnvSetupError`). :class:`~torch_pepper.rollouts.env_episodes.EnvEpisodes` splits
 a search's rollouts into passes."""
 
 from __future__ import annotations
@@ -14,25 +14,11 @@ from torch import Tensor
 from torchrl.data import Bounded
 from torchrl.envs import EnvBase, TransformedEnv
 
-from .feature_transforms import ObservationFeatures, find_transform
+from ..envs.errors import EnvSetupError
+from ..envs.feature_transforms import ObservationFeatures, find_transform
 from .gym_steps import direct_steps
 
 __all__ = ["EnvSetupError", "Pass", "PassPlayer", "action_dim", "flat_batch", "innermost"]
-
-
-class EnvSetupError(ValueError):
-    """The env cannot be trained on as it was given (an id Gymnasium does not know, discrete
-    actions, no time limit, ...): raised while the envs are built, before a run writes anything.
-
-    Attributes:
-        problem: what is wrong.
-        keyword, value: the ``train`` argument that fixes it and a value to give it (the
-            message then ends "pass keyword=value"), or None and "": the message is the problem.
-    """
-
-    def __init__(self, problem: str, keyword: str | None = None, value: str = "") -> None:
-        self.problem, self.keyword, self.value = problem, keyword, value
-        super().__init__(problem if keyword is None else f"{problem}: pass {keyword}={value}")
 
 
 def innermost(env: EnvBase) -> EnvBase:
@@ -124,7 +110,7 @@ class Pass:
 class PassPlayer:
     """Plays :class:`Pass` es on one featured env of batch ``()`` or ``(n,)``, ``a_t = Theta phi_t``:
     ``player(pass) -> TensorDict [n, T]`` (the keys of
-    :class:`~torch_pepper.envs.env_episodes.EnvEpisodes`, without the theta key).
+    :class:`~torch_pepper.rollouts.env_episodes.EnvEpisodes`, without the theta key).
 
     Args:
         env: the featured env (``"features"`` in every step).

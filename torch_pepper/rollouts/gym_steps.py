@@ -9,7 +9,7 @@ when a pass's copies are split over workers: 20 copies stepped 1.27x as fast as 
 the physics would allow 2x. The same pass stepped here costs about 0.2 ms besides the copies.
 
 What is played is the env's own: the seeding and the reset at the start of a pass stay
-torchrl's (:class:`~torch_pepper.envs.rollouts.PassPlayer` does them), the copies are the
+torchrl's (:class:`~torch_pepper.rollouts.passes.PassPlayer` does them), the copies are the
 same Gymnasium env's, and the features are computed by the feature transforms' own
 functions, in the same dtypes (observations, rewards and actions cast as the wrapper's specs
 cast them). A test checks the passes against torchrl's step loop bit for bit. Only the envs
@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 from torchrl.envs import CatTensors, Compose, EnvBase, StepCounter, TransformedEnv
 
-from .feature_transforms import ObservationFeatures, TimeFeatures, observation_features
+from ..envs.feature_transforms import ObservationFeatures, TimeFeatures, observation_features
 
 __all__ = ["DirectGymSteps", "direct_steps"]
 

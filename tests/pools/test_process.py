@@ -1,10 +1,10 @@
-"""``ProcessPool`` (``experiment/pool.py``): picklable units in spawned processes, their results
+"""``ProcessPool`` (``pools/process.py``): picklable units in spawned processes, their results
 by key, their news, and a unit's exception raised after ``failed`` is told."""
 
 import pytest
 
-from tests.experiment.pool_units import Fail, Square
-from torch_pepper.experiment.pool import ProcessPool
+from tests.pools.units import Fail, Square
+from torch_pepper.pools.process import ProcessPool
 
 
 def test_units_run_in_other_processes_and_their_results_and_news_arrive_by_key():

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from torch_pepper.envs.player_pool import PlayerPool
+from torch_pepper.pools.players import PlayerPool
 
 
 class Sleeper:

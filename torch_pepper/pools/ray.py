@@ -1,5 +1,5 @@
 """Units of work on a Ray cluster: :class:`RayPool`, the cluster implementation of
-:class:`~torch_pepper.experiment.pool.ProcessPool`'s :meth:`run`.
+:class:`~torch_pepper.pools.process.ProcessPool`'s :meth:`run`.
 
 A unit (a picklable ``unit(report) -> result``) runs as a Ray task with ``threads`` CPUs;
 ``report(news)`` reaches the driver through a Ray queue. Ray reruns a task whose worker
@@ -28,7 +28,7 @@ _STARTED = "__started__"  # the news a unit sends first, with its process id
 
 
 def _call(key: Hashable, unit, queue, threads: int) -> Any:
-    from .pool import set_worker_threads
+    from .process import set_worker_threads
 
     set_worker_threads(threads)
     queue.put((key, _STARTED, os.getpid()))
