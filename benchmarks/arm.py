@@ -25,7 +25,7 @@ from collections import defaultdict
 
 import torch
 
-from torch_pepper.search import make_search
+from torch_pepper.search import REGISTRY, SearchSettings
 from torch_pepper.tasks.arm import make_task
 
 TRIALS, ITERATIONS, H, K, N = 30, 200, 50, 25, 11
@@ -49,8 +49,9 @@ def hardware() -> str:
 
 def run(algo: str, trials: int, iterations: int, env, seed: int = 0) -> dict[str, float]:
     """Seconds spent in each part of ``iterations`` ask/episode/tell rounds of ``trials`` learners."""
-    search = make_search(algo, action_dim=26, feature_dim=19, batch_shape=(trials,), rollouts=H,
-                         elites=K, init_variance=S0, latent_dim=N, seed=seed)
+    entry = REGISTRY[algo]  # latent_dim for the algorithms that have one
+    search = entry.build(SearchSettings(action_dim=26, feature_dim=19, batch_shape=(trials,), rollouts=H, elites=K,
+                                        init_variance=S0, seed=seed), entry.options_from({"latent_dim": N}))
     t = defaultdict(float)
     for _ in range(iterations):
         t0 = time.perf_counter()

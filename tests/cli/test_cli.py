@@ -64,13 +64,13 @@ def test_defaults_build_the_documented_run_config(name, tmp_path, monkeypatch):
         "nao": RunConfig(algos=["pepper"], trials=1, iterations=30, rollouts=20, elites=5, latent_dim=5,
                          init_variance=0.01, variance_floor=1e-6),
         "bukin": RunConfig(algos=["pepper"], trials=10, iterations=100, rollouts=20, elites=5, latent_dim=1,
-                           init_variance=4.0, variance_floor=1e-28, extra={"temperature": 0.01}),
+                           init_variance=4.0, variance_floor=1e-28, temperature=0.01),
         # None: derived from the env by torch_pepper.train
         "gym": RunConfig(algos=["pepper-adaptive"], trials=1, iterations=100, rollouts=20, elites=None,
-                         latent_dim=None, init_variance=None, variance_floor=1e-6,
+                         latent_dim=None, init_variance=None, variance_floor=1e-6, weighting="reps",
+                         temperature=None, space=None,
                          extra={"env_id": "Pendulum-v1", "features": "observation", "max_steps": None,
-                                "eval_episodes": 1, "common_starts": False, "weighting": "reps",
-                                "temperature": None, "space": None}),
+                                "eval_episodes": 1, "common_starts": False}),
     }[name]
     assert seen["cfg"] == expected
     assert seen["options"] == {"arm": {"workers": 2, "cluster": None}, "nao": {"workers": 2, "cluster": None},
@@ -133,7 +133,7 @@ BAD = [
     (["bukin", "--latent-dim", "two"], "--latent-dim"),
     (["bukin", "--device", "foo"], "device 'foo'"),
     (["bukin", "--temperature", "0"], "--temperature"),
-    (["bukin", "--elites", "21"], "--elites"),
+    (["bukin", "--elites", "21"], "elites k=21 must be between 1 and the number of rollouts H=20"),
     (["bukin", "--seed", "-1"], "--seed"),
     (["bukin", "--threads", "0"], "--threads"),
     (["nao", "--workers", "-1"], "--workers"),

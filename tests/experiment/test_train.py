@@ -68,9 +68,9 @@ def test_a_train_config_and_keywords_at_once_are_refused():
 def test_from_run_config_takes_the_shared_settings_and_trains_extra():
     run = RunConfig(algos=["pepper", "cmaes"], trials=3, iterations=7, rollouts=6, elites=3, latent_dim=2,
                     init_variance=0.25, seed=4, device="cpu", variance_floor=1e-5, estep="old-mean",
-                    checkpoint_every=0.0,
-                    extra={"env_id": "Pendulum-v1", "features": "time", "max_steps": 9, "weighting": "topk",
-                           "temperature": 0.5, "eval_episodes": 2, "common_starts": True, "space": "action"})
+                    checkpoint_every=0.0, weighting="topk", temperature=0.5, space="action",
+                    extra={"env_id": "Pendulum-v1", "features": "time", "max_steps": 9, "eval_episodes": 2,
+                           "common_starts": True})
     assert TrainConfig.from_run_config(run) == TrainConfig(
         algorithm=["pepper", "cmaes"], trials=3, iterations=7, rollouts=6, elites=3, latent_dim=2,
         init_variance=0.25, seed=4, device="cpu", variance_floor=1e-5, estep="old-mean", checkpoint_every=0.0,

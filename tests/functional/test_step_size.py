@@ -170,7 +170,7 @@ def test_a_mirrored_search_draws_pairs_through_the_mean_and_survives_tied_pairs(
     g = torch.Generator().manual_seed(6)
     pol = PePPERPolicy(action_dim=3, feature_dim=2, latent_dim=2, batch_shape=(4,), dtype=F64, generator=g)
     kw = dict(weighting="reps", credit="episode", exploration_centre=1.0, step_size="csa", variance_floor=1e-12)
-    search = PePPERSearch(pol, PePPERLoss(pol, mirrored=True, generator=g, **kw), rollouts=8, generator=g,
+    search = PePPERSearch(pol, PePPERLoss(pol, generator=g, **kw), rollouts=8, generator=g,
                           mirrored=True)
     theta = search.ask()
     assert torch.allclose(theta[:, :4] + theta[:, 4:], 2 * pol.M.detach().unsqueeze(1), atol=1e-12)

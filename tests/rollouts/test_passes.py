@@ -4,7 +4,6 @@
 import pytest
 import torch
 from torchrl.envs import PendulumEnv
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torch_pepper.envs import GymFactory, with_features
 from torch_pepper.rollouts.env_episodes import EnvEpisodes
@@ -28,8 +27,7 @@ def test_common_starts_give_an_iterations_rollouts_one_start_and_the_evaluation_
     common = episodes(4, common_starts=True, eval_episodes=2)
     first, second = starts(common.episode(theta))[0], starts(common.episode(theta))[0]
     assert torch.equal(first, first[:1].expand_as(first)) and not torch.equal(first, second)
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        evals = [starts(common.episode(theta[:, :1]))[0] for _ in range(2)]  # (2, o): its two episodes
+    evals = [starts(common.evaluate(theta[:, 0]))[0] for _ in range(2)]  # (2, o): its two episodes
     assert torch.equal(evals[0], evals[1]) and not torch.equal(evals[0][0], evals[0][1])
     assert common.eval_seeds() == [0]
     # without them every rollout starts elsewhere

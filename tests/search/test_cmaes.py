@@ -16,7 +16,7 @@ torch.set_num_threads(1)
 def test_cmaes_refuses_a_non_positive_initial_variance(s0):
     with pytest.raises(ValueError, match="initial variance"):
         CMAESSearch(torch.zeros(2, 3, 1), init_variance=s0, rollouts=6, elites=3, seed=0)
-    with pytest.raises(ValueError, match="init_variance"):
+    with pytest.raises(ValueError, match="initial variance"):
         make_search("cmaes", action_dim=3, feature_dim=1, batch_shape=(2,), rollouts=6, elites=3, init_variance=s0)
 
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torch_pepper.search import Algorithm, GaussianSearch, Search, SearchSettings, make_search, registry
+from torch_pepper.search import Algorithm, GaussianSearch, NoOptions, Search, SearchSettings, make_search, registry
 
 torch.set_num_threads(1)
 
@@ -29,7 +29,7 @@ class EliteMeanSearch(GaussianSearch):
         self._mean = theta.gather(-3, best[..., None, None].expand(*best.shape, *self.shape[-2:])).mean(-3)
 
 
-def _elite_mean(s: SearchSettings) -> Search:
+def _elite_mean(s: SearchSettings, o: NoOptions) -> Search:
     return EliteMeanSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, elites=s.elites,
                            seed=s.seed)
 

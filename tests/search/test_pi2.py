@@ -233,7 +233,7 @@ def test_pi2_learns_a_per_step_tracking_task():
     final = {}
     for algo in ("pi2", "pibb"):
         s = make_search(algo, action_dim=d, feature_dim=p, batch_shape=(4,), rollouts=10, elites=None,
-                        init_variance=1.0, seed=1, dtype=F64, credit="features")
+                        init_variance=1.0, seed=1, dtype=F64, **({"credit": "features"} if algo == "pi2" else {}))
         for _ in range(40):
             s.tell(tracking_td(s.ask(), phi, target))
         final[algo] = error(s.mean)

@@ -30,6 +30,8 @@ PROG = "torch-pepper"
 #: ``config``); a resumed run takes them from its checkpoint.
 CONFIG_OPTIONS = ("algos", "trials", "iterations", "rollouts", "elites", "latent_dim", "init_variance",
                   "seed", "device", "variance_floor", "estep", "checkpoint_every")
+#: A task's own options that are the run's search settings (``RunConfig`` fields, not ``extra``).
+SEARCH_OPTIONS = ("weighting", "temperature", "space")
 
 
 #: What a default of None means, where it is not "derived from the env".
@@ -232,8 +234,6 @@ def _prepare(args):
                 raise UsageError(f"{spec.name} needs {option.metavar}, {option.help} (e.g. {PROG} {spec.name} "
                                  f"InvertedPendulum-v5), or --resume DIR")
         algos = _check_algos(args.algos)
-        if args.elites is not None and args.elites > args.rollouts:
-            raise UsageError(f"--elites {args.elites} must be at most --rollouts {args.rollouts}")
         if spec.action_dim is not None and args.latent_dim not in ("auto", None) and args.latent_dim > spec.action_dim:
             raise UsageError(f"--latent-dim {args.latent_dim} exceeds the {spec.name} task's {spec.action_dim} "
                              f"action dims; give 1 to {spec.action_dim} or 'auto'")
@@ -242,7 +242,10 @@ def _prepare(args):
         args.out = args.out if args.out is not None else Path("runs", spec.name, *named)
         config = {key: getattr(args, key) for key in CONFIG_OPTIONS}
         config["algos"] = algos
-        config["extra"] = {o.name: getattr(args, o.name) for o in spec.options if o.in_config}
+        extra = {o.name: getattr(args, o.name) for o in spec.options if o.in_config}
+        # the algorithms' options among them are the run's own settings (RunConfig.search_options)
+        config.update({k: extra.pop(k) for k in SEARCH_OPTIONS if k in extra})
+        config["extra"] = extra
     _check_writable(Path(args.out), "--resume" if args.resume is not None else "--out")
     return args, spec, config
 

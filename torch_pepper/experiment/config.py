@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..names import ALGORITHMS, PAIRED, missing_extra
+from ..search.base import check_elites, check_initial_variance
 
 __all__ = ["RunConfig"]
 
@@ -33,6 +34,9 @@ class RunConfig:
     ``elites=None``: each algorithm's own default (see :func:`~torch_pepper.search.make_search`).
     ``latent_dim=None`` / ``init_variance=None``: the task's default, for tasks that derive
     them from the env (:func:`torch_pepper.train` does, before the run starts).
+    ``latent_dim``, ``variance_floor``, ``estep``, ``weighting``, ``temperature`` and ``space``
+    are the algorithms' options (:meth:`search_options`): each algorithm takes those it
+    declares, and its own code checks them.
     """
 
     algos: Sequence[str]
@@ -46,11 +50,19 @@ class RunConfig:
     device: str = "cpu"
     variance_floor: float = 1e-6
     estep: str = "new-mean"
+    weighting: str = "topk"
+    temperature: float | None = None
+    space: str = "action"
     checkpoint_every: float = 2.0  # seconds between checkpoints; 0 = after every iteration
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.check()
+
+    def search_options(self) -> dict:
+        """The options every algorithm of the run is offered (each takes those it declares)."""
+        return dict(latent_dim=self.latent_dim, variance_floor=self.variance_floor, estep=self.estep,
+                    weighting=self.weighting, temperature=self.temperature, space=self.space)
 
     def check(self) -> None:
         """Raise a ``ValueError`` naming the first setting that makes no sense."""
@@ -72,14 +84,11 @@ class RunConfig:
         if paired and self.rollouts % 2:
             raise ValueError(f"{', '.join(paired)} draw{'s' if len(paired) == 1 else ''} antithetic pairs of rollouts: "
                              f"give an even number of rollouts, not {self.rollouts}")
-        if self.elites is not None:
-            _whole("elites", self.elites, 1)
-            if self.elites > self.rollouts:
-                raise ValueError(f"RunConfig.elites ({self.elites}) must be at most rollouts ({self.rollouts})")
+        check_elites(self.elites, self.rollouts, "RunConfig.")
         if self.latent_dim not in ("auto", None):
             _whole("latent_dim", self.latent_dim, 1)
         if self.init_variance is not None:
-            _number("init_variance", self.init_variance, positive=True)
+            check_initial_variance("RunConfig.init_variance", self.init_variance)
         # a floor of 0 lets a variance collapse to exactly 0, and the next update then fails
         _number("variance_floor", self.variance_floor, positive=True)
         _number("checkpoint_every", self.checkpoint_every, positive=False)

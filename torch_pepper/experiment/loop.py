@@ -11,22 +11,18 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..search import REGISTRY, Search, episode_returns, make_search
+from ..search import REGISTRY, Search, SearchSettings, episode_returns
 from .config import RunConfig
 from .results import stats
-from .task import Task
+from .task import Task, evaluation
 
 __all__ = ["evaluate_mean", "run_algorithm"]
 
 
 def evaluate_mean(task: Task, search: Search) -> dict[str, Tensor]:
     """The mean policy's return (the mean over its episodes) and task metrics, per trial
-    ``(*B,)``, played under torchrl's ``ExplorationType.DETERMINISTIC``."""
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        # one rollout per learner, [*B, 1, T], or N where the env plays N evaluation episodes
-        td = task.env.episode(search.mean.unsqueeze(-3))
+    ``(*B,)``, from the episode source's evaluation (:func:`~torch_pepper.experiment.task.evaluation`)."""
+    td = evaluation(task.env, search.mean)  # [*B, N, T]
     out = {"return": episode_returns(td).mean(-1)}
     out.update({k: v.reshape(out["return"].shape) for k, v in task.metrics(td, search).items()})
     return out
@@ -55,19 +51,18 @@ def _trial_range(algo: str, cfg: RunConfig, trials: tuple[int, int] | None) -> t
 
 def build_search(task: Task, algo: str, cfg: RunConfig, lo: int, hi: int) -> Search:
     """The search of ``algo`` for the trials ``lo..hi-1`` of ``cfg`` (learner ``b`` is trial
-    ``lo + b``, seeded ``cfg.seed + lo`` for the range)."""
+    ``lo + b``, seeded ``cfg.seed + lo`` for the range), with the options of ``cfg`` that
+    ``algo`` declares and the task's credit."""
     if cfg.latent_dim is None or cfg.init_variance is None:
         raise ValueError("RunConfig.latent_dim and init_variance must be set before a run (None is a task's "
                          "placeholder for a value it derives from the env)")
     g = torch.Generator().manual_seed(cfg.seed)
     mean0 = None if task.mean0 is None else task.mean0(cfg.trials, g)[lo:hi].to(cfg.device, task.dtype)
-    return make_search(
-        algo, action_dim=task.action_dim, feature_dim=task.feature_dim, batch_shape=(hi - lo,),
-        rollouts=cfg.rollouts, elites=cfg.elites, init_variance=cfg.init_variance, latent_dim=cfg.latent_dim,
-        temperature=task.temperature, variance_floor=cfg.variance_floor, estep=cfg.estep,
-        weighting=task.weighting, space=task.space, credit=task.credit, mean0=mean0, seed=cfg.seed + lo,
-        dtype=task.dtype, device=cfg.device,
-    )
+    settings = SearchSettings(action_dim=task.action_dim, feature_dim=task.feature_dim, batch_shape=(hi - lo,),
+                              rollouts=cfg.rollouts, elites=cfg.elites, init_variance=cfg.init_variance, mean0=mean0,
+                              seed=cfg.seed + lo, dtype=task.dtype, device=cfg.device)
+    entry = REGISTRY[algo]
+    return entry.build(settings, entry.options_from(dict(cfg.search_options(), credit=task.credit)))
 
 
 @dataclass

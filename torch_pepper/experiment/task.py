@@ -13,18 +13,42 @@ from torch import Tensor
 
 from ..search import Search
 
-__all__ = ["EpisodeSource", "IterationHook", "Task"]
+__all__ = ["EpisodeSource", "IterationHook", "Task", "evaluation"]
 
 
 @runtime_checkable
 class EpisodeSource(Protocol):
-    """Plays rollouts: ``episode(theta)`` with ``theta`` ``(*B, H, d, p)`` (one parameter
-    matrix per rollout, held for its episode) gives the episodes as a TensorDict
-    ``[*B, H, T]`` with at least ``("next", "reward")`` and ``("next", "done")``. The mean
-    policy's evaluation calls it with ``H = 1`` (an env that plays ``N`` evaluation episodes
-    per policy may return ``[*B, N, T]``)."""
+    """Plays rollouts: the seam where a simulator plugs in (batched on a GPU or many cores,
+    or a torchrl env through :class:`~torch_pepper.rollouts.env_episodes.EnvEpisodes`).
+
+    ``episode(theta)``: ``theta`` ``(*B, H, d, p)``, one parameter matrix per rollout, held
+    for its episode -> the episodes, a TensorDict ``[*B, H, T]`` with at least
+    ``("next", "reward")`` (and ``("next", "done")`` where episodes end early; the EM
+    algorithms also read ``"features"`` and ``"action"``).
+
+    A source may also define ``evaluate(mean)``: the mean policies ``(*B, d, p)`` ->
+    ``[*B, N, T]``, its evaluation episodes (other envs, seeds or counts than the rollouts').
+    Without it, the evaluation is ``episode(mean[..., None, :, :])`` (:func:`evaluation`).
+
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> class Quadratic:  # one step, reward -|theta|^2
+    ...     def episode(self, theta):
+    ...         r = -(theta ** 2).sum((-1, -2))[..., None, None]  # (*B, H, T=1, 1)
+    ...         return TensorDict({("next", "reward"): r}, batch_size=r.shape[:-1])
+    >>> evaluation(Quadratic(), torch.ones(4, 2, 3)).batch_size
+    torch.Size([4, 1, 1])
+    """
 
     def episode(self, theta: Tensor) -> TensorDictBase: ...
+
+
+def evaluation(source: EpisodeSource, mean: Tensor) -> TensorDictBase:
+    """The evaluation episodes ``[*B, N, T]`` of the mean policies ``mean`` ``(*B, d, p)``:
+    ``source.evaluate(mean)`` where the source defines it, else ``source.episode`` of one
+    rollout per learner."""
+    evaluate = getattr(source, "evaluate", None)
+    return evaluate(mean) if evaluate is not None else source.episode(mean.unsqueeze(-3))
 
 
 class IterationHook:
@@ -69,18 +93,14 @@ class Task:
         metrics: maps the mean policy's episode (``[*B, 1, T]``) and the search to per-trial
             metrics ``{name: (*B,)}`` (the return is always added).
         mean0: optional ``(trials, generator) -> (trials, d, p)`` initial means.
-        temperature: ``lambda`` of the exponential reward transform, None if the rewards
-            are already >= 0.
         on_iteration: optional :class:`IterationHook` (anything with its three methods).
         dtype: of the search's tensors.
-        weighting: how the EM algorithms weigh rollouts, ``"topk"`` (the thesis) or ``"reps"``
-            (signed returns), see :class:`~torch_pepper.search.SearchSettings`.
-        space: where the EM algorithms fit their exploration, ``"action"`` (the thesis) or
-            ``"parameter"`` (the rollouts' ``Theta``), see :class:`~torch_pepper.search.SearchSettings`.
-        credit: how an algorithm whose registry entry declares ``credit`` (``pepper-adaptive``'s
-            REPS) credits the steps of a rollout: ``"episode"``, or ``"features"`` (only for
-            tasks where a step's reward depends on that step's action alone), see
-            :class:`~torch_pepper.search.SearchSettings`.
+        credit: what the env's rewards allow the algorithms that credit steps (an option
+            ``credit``): ``"episode"``, or ``"features"`` where a step's reward depends on that
+            step's action alone.
+
+    The search's settings (weighting, temperature, space, ...) are the run's
+    (:class:`~torch_pepper.experiment.RunConfig`), not the task's.
     """
 
     name: str
@@ -89,11 +109,8 @@ class Task:
     feature_dim: int
     metrics: Callable[[TensorDictBase, Any], dict[str, Tensor]] = lambda td, search: {}
     mean0: Callable[[int, torch.Generator], Tensor] | None = None
-    temperature: float | None = None
     on_iteration: IterationHook | None = None
     dtype: torch.dtype = torch.float32
-    weighting: str = "topk"
-    space: str = "action"
     credit: str = "episode"
 
     def __post_init__(self) -> None:

@@ -243,15 +243,14 @@ def _env_task(make_env, env: EnvBase | None, eval_base: EnvBase, first: EnvBase,
         algos=c.algos, trials=c.trials, iterations=c.iterations, rollouts=c.rollouts, elites=c.elites,
         latent_dim=math.ceil(d / 2) if c.latent_dim is None else c.latent_dim, init_variance=init_variance,
         seed=c.seed, device=c.device, variance_floor=c.variance_floor, checkpoint_every=c.checkpoint_every,
-        estep=c.estep, extra={"env": label, "features": c.features, "max_steps": T, "feature_dim": p,
-                              "weighting": c.weighting, "temperature": c.temperature, "space": c.space,
-                              "eval_episodes": c.eval_episodes, "common_starts": c.common_starts, **(extra or {})},
+        estep=c.estep, weighting=c.weighting, temperature=c.temperature, space=c.space,
+        extra={"env": label, "features": c.features, "max_steps": T, "feature_dim": p,
+               "eval_episodes": c.eval_episodes, "common_starts": c.common_starts, **(extra or {})},
     )
     if isinstance(cfg.latent_dim, int) and cfg.latent_dim > d:
         raise EnvSetupError(f"latent_dim {cfg.latent_dim} exceeds the env's {d} action dims; give 1 to {d} or 'auto'")
     task = Task(name=name or label, env=episodes, action_dim=d, feature_dim=p, metrics=_metrics,
-                temperature=c.temperature, on_iteration=_EnvState(episodes), dtype=torch.float64,
-                weighting=c.weighting, space=c.space)
+                on_iteration=_EnvState(episodes), dtype=torch.float64)
     layout = dict(features=c.features, max_steps=T, env=label, num_features=None if time is None else time.num_features,
                   observation_keys=None if obs is None else list(obs.in_keys),
                   action_shape=tuple(action_spec.shape[len(eval_base.batch_size):]), action_dtype=action_spec.dtype,

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from ..envs.feature_transforms import FEATURE_KINDS
 from ..names import DEFAULT_ALGORITHM, DEFAULT_FEATURES, SPACES, missing_extra
 from ..objectives.weighting import make_weighting
-from ..search.registry import ADAPTIVE_EPSILON
+from ..search.pepper_adaptive import ADAPTIVE_EPSILON
 from .config import RunConfig
 
 __all__ = ["TrainConfig"]
@@ -84,7 +84,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.features not in FEATURE_KINDS:
             raise ValueError(f"features must be one of {', '.join(FEATURE_KINDS)}, got {self.features!r}")
-        # the losses' own checks, before any env is built
+        # the weighting's own check (REPS takes no temperature), before any env is built
         make_weighting(self.weighting, temperature=self.temperature, epsilon=ADAPTIVE_EPSILON, credit="episode")
         if self.space is None:
             self.space = "parameter" if "observation" in self.features else "action"

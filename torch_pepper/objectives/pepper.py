@@ -17,58 +17,42 @@ __all__ = ["PePPERLoss"]
 
 
 class PePPERLoss(_EMLoss):
-    """PePPER's EM (Alg. 1 with ``noise="isotropic"``, Alg. 2 with ``"diagonal"``).
+    """PePPER's EM (Alg. 1 for an ``"isotropic"`` policy, Alg. 2 for ``"diagonal"``), with
+    optional step controls beyond the thesis (docs/design.md section 4).
 
-    ``em_step(td)``: M (3.16) first, then the E-step (3.12, 3.13), then W (3.20), then D
-    (3.31) or ``sigma^2`` (3.23). Feature directions no weighted, valid sample excited (late
-    time features no selected episode reached) keep their old mean
-    (:func:`~torch_pepper.functional.mean_update`). The E-step's mean (``estep``): ``"new-mean"`` (default)
-    takes it at the point the exploration is measured from (the centre below: ``M'`` for
-    the default ``c = 0``); ``"old-mean"`` at ``M_old``, the order of the thesis's
-    pseudo-code.
+    :meth:`em_step` writes the closed-form update into the policy: M (3.16), the E-step (3.12,
+    3.13), W (3.20), D (3.31) or ``sigma^2`` (3.23); feature directions that no weighted,
+    valid sample excited keep their old mean. :meth:`forward` returns ``loss_em``, minus the
+    weighted marginal log-likelihood in M plus the expected complete-data bound in W and D at
+    the E-step statistics of the parameters that drew the batch, so that its gradient
+    vanishes at :meth:`em_step`'s result.
 
-    ``exploration_centre=c`` (beyond the thesis; 0, the thesis's, by default) measures the
-    exploration for W and D (and, with ``estep="new-mean"``, the E-step) from
-    ``(1 - c) M' + c M_old``: with ``c = 1`` from the mean the rollouts were drawn around, as
-    PoWER and CMA-ES's rank-mu update do, so a consistent mean shift widens the exploration
-    along it instead of shrinking it. With ``latent_dim="auto"`` on the policy, its
-    :attr:`~torch_pepper.PePPERPolicy.latent_adapter` prunes or grows a column after each
-    update (``generator`` draws a regrown column's signs).
-
-    ``step_size="csa"`` (beyond the thesis; :mod:`torch_pepper.functional.step_size`):
-    CMA-ES's cumulative step-size adaptation on top of EM. The mean steps, whitened by their
-    distribution under random selection, accumulate in :attr:`step_path`; after each
-    update the exploration ``W W^T + D`` is scaled up where the path is longer than under
-    random selection (the steps go one way) and down where it is shorter (they cancel).
-    ``None`` (the default): EM alone. ``mirrored=True`` tells it that the batch's rollouts
-    come in mirrored pairs, rows ``h`` and ``h + ceil(H / 2)`` drawn as ``M +- X``
-    (:class:`~torch_pepper.search.EMSearch` with ``mirrored=True`` draws them so), whose
-    mean steps have their own null (:func:`~torch_pepper.functional.mirrored_pairing`).
-
-    Step control (beyond the thesis; :mod:`torch_pepper.functional.trust_region`). With
-    ``entropy_loss=gamma`` the new exploration ``W W^T + D`` loses at most ``gamma`` nats of
-    entropy per parameter (it is scaled up where it would lose more). With ``kl_bound=epsilon``
-    the new search distribution over ``Theta`` stays within ``KL(new || old) <= epsilon`` of
-    the old one (in nats per sample: the mean over the batch's steps of the KL between the
-    action distributions, or per column of ``Theta`` in parameter space; see
-    :func:`~torch_pepper.functional.pepper_kl`): where the update (after the entropy bound)
-    goes further, it is replaced by the EM update regularised towards the old distribution
-    with the least weight that meets the bound; mean and exploration are governed together. Learners within both bounds keep
-    the plain update bit for bit; ``None`` (the default) switches a bound off. ``loss_em`` is
-    the plain update's objective (its gradient vanishes at a bounded result only where the
-    bounds were slack).
-
-    ``forward(td)``: ``loss_em`` = minus [the weighted marginal log-likelihood
-    ``sum Q log N(a; M phi, |phi|^2 (W W^T + D))`` in M, plus the expected complete-data bound
-    in W and D with the E-step statistics held fixed] (per learner, summed over learners).
-    The E-step statistics are those of the parameters that drew the batch: the policy's
-    current ones, or, once ``em_step`` has consumed a batch with the same content (the batch
-    or a copy of it), the ones it started from -- so that the gradient of ``loss_em``
-    vanishes at ``em_step``'s result.
+    Args:
+        policy: the :class:`~torch_pepper.PePPERPolicy` to update (``latent_dim="auto"``: its
+            latent adapter prunes or grows a column after each update).
+        estep: the E-step's mean, ``"new-mean"`` (at the point the exploration is measured
+            from) or ``"old-mean"`` (at ``M_old``, the thesis's pseudo-code order).
+        exploration_centre: ``c`` in ``[0, 1]``: W and D measure the exploration from
+            ``(1 - c) M' + c M_old`` (0: the thesis's ``M'``; 1: the mean the rollouts were
+            drawn around, as CMA-ES's rank-mu update).
+        kl_bound: ``KL(new || old) <= epsilon`` nats per sample for the search distribution
+            (:func:`~torch_pepper.functional.pepper_kl`), or None.
+        entropy_loss: the most entropy, in nats per parameter, the exploration may lose per
+            update, or None.
+        step_size: ``"csa"``: cumulative step-size adaptation of ``W W^T + D`` after EM
+            (:mod:`torch_pepper.functional.step_size`; :attr:`step_path` ``(*B, d, p)`` holds
+            its path), or None. Excludes ``kl_bound`` and ``entropy_loss``.
+        generator: draws a regrown latent column's signs and CSA's null directions.
+        **kwargs: the weighting of :class:`~torch_pepper.objectives.base._EMLoss` (``elites``,
+            ``weighting``, ``temperature``, ``epsilon``, ``credit``, ``space``,
+            ``variance_floor``).
 
     Input: a TensorDict ``[*B, H, T]`` with ``"features"``, ``"action"``,
-    ``("next", "reward")``, ``("next", "done")``, one episode per row from its first step
-    (see :meth:`~torch_pepper.objectives.base._EMLoss.prepare`).
+    ``("next", "reward")`` and optionally ``("next", "done")``, one episode per row.
+
+    Raises:
+        ValueError: a setting out of range, or rollout data with NaN or infinite values.
+        RuntimeError: an update that would give non-finite parameters (nothing is written).
 
     >>> from torch_pepper import PePPERPolicy
     >>> pol = PePPERPolicy(action_dim=3, feature_dim=2, latent_dim=1)
@@ -90,7 +74,6 @@ class PePPERLoss(_EMLoss):
         kl_bound: float | None = None,
         entropy_loss: float | None = None,
         step_size: str | None = None,
-        mirrored: bool = False,
         generator: torch.Generator | None = None,
         **kwargs,
     ) -> None:
@@ -100,7 +83,7 @@ class PePPERLoss(_EMLoss):
         if step_size is not None and (kl_bound is not None or entropy_loss is not None):
             raise ValueError("step_size='csa' rescales the exploration after the update, which would void kl_bound "
                              "and entropy_loss: choose one step control (step_size=None with the bounds)")
-        self.step_size, self.mirrored = step_size, bool(mirrored)
+        self.step_size = step_size
         self.step_path: Tensor | None = None  # (*B, d, p): CSA's evolution path, zeros before the first update
         for name, bound in (("kl_bound", kl_bound), ("entropy_loss", entropy_loss)):
             if bound is not None and (isinstance(bound, bool) or not (bound > 0 and math.isfinite(bound))):
@@ -120,8 +103,15 @@ class PePPERLoss(_EMLoss):
         return ((pol.W * pol.W).sum(-1) + pol.noise_diag).mean(-1)
 
     @torch.no_grad()
-    def em_step(self, td: TensorDictBase) -> TensorDict:
+    def em_step(self, td: TensorDictBase, *, pairing: Tensor | None = None) -> TensorDict:
         """One closed-form EM update, written into the policy. Returns diagnostics ``[*B]``.
+
+        Args:
+            td: the rollouts ``[*B, H, T]``.
+            pairing: ``(m, H)``, for rollouts drawn in mirrored pairs: entry ``(i, h)`` is
+                ``+1`` if rollout ``h`` is ``M + X_i``, ``-1`` if it is ``M - X_i``, else 0
+                (:attr:`~torch_pepper.search.EMSearch.pairing`); the step-size adaptation then
+                measures the mean step against the pairs' own null. None: independent rollouts.
 
         Nothing is written when it raises: every value is computed and checked first.
         """
@@ -142,7 +132,7 @@ class PePPERLoss(_EMLoss):
         )  # (3.31) / (3.23)
         path = None
         if self.step_size == "csa":
-            W, D, path = self._adapted_scale(batch, M - M_old, W, D, W_old, D_old)
+            W, D, path = self._adapted_scale(batch, M - M_old, W, D, W_old, D_old, pairing)
         M, W, D = self._bounded(batch, (M, W, D), (M_old, W_old, D_old))
         self._check_update(M=M, W=W, D=D, step_path=path)
         self._remember(batch, (M_e, W_old, D_old, centre))
@@ -158,13 +148,13 @@ class PePPERLoss(_EMLoss):
             pol.D.copy_(D)
         return TensorDict(diagnostics, batch_size=pol.batch_shape)
 
-    def _adapted_scale(self, batch, dM: Tensor, W: Tensor, D: Tensor, W_old: Tensor, D_old: Tensor
-                       ) -> tuple[Tensor, Tensor, Tensor]:
+    def _adapted_scale(self, batch, dM: Tensor, W: Tensor, D: Tensor, W_old: Tensor, D_old: Tensor,
+                       pairing: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
         """CSA: ``W, D`` scaled by the path's verdict on the mean step ``dM``, and the new path."""
         k = batch.rollout_weight.shape[-1]
-        if self.mirrored:
-            pairing = F.mirrored_pairing(batch.idx, batch.returns.shape[-1])
-            V, scale = F.mirrored_mean_step_null(batch.phi, batch.Q, k, pairing)
+        if pairing is not None:
+            kept = pairing.to(batch.idx.device).T[batch.idx].transpose(-1, -2).contiguous()  # (*B, m, k)
+            V, scale = F.mirrored_mean_step_null(batch.phi, batch.Q, k, kept)
             Z = F.whitened_mean_step(dM, W_old, D_old, V, scale=scale, generator=self.generator)
         else:
             Z = F.whitened_mean_step(dM, W_old, D_old, F.mean_step_null(batch.phi, batch.Q, k))

@@ -10,7 +10,6 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, exploration_type
 
 from ..functional import valid_mask
 from ..modules.policies import THETA_KEY
@@ -25,9 +24,9 @@ class EnvEpisodes:
 
     Args:
         rollout_env, eval_env: featured envs (``"features"`` in every step) of batch ``()`` or
-            ``(n,)``; the mean policy is played on ``eval_env`` (under torchrl's
-            ``ExplorationType.DETERMINISTIC``, as the runner evaluates), the rollouts on
-            ``rollout_env``. Rows are played ``n`` at a time; a last, partial pass is padded.
+            ``(n,)``; :meth:`evaluate` plays the mean policies on ``eval_env``, :meth:`episode`
+            the rollouts on ``rollout_env``. Rows are played ``n`` at a time; a last, partial
+            pass is padded.
         max_steps: ``T``; a pass stops once every real row's episode has ended.
         groups: ``B``, the learners: each keeps its own observation statistics.
         seed: every pass first seeds the env with ``seed`` plus the pass count (restored
@@ -107,11 +106,17 @@ class EnvEpisodes:
         if self.moments is not None:
             self.moments.load_state_dict(state["moments"])
 
-    @torch.no_grad()
     def episode(self, theta: Tensor) -> TensorDictBase:
-        which = "eval" if exploration_type() == ExplorationType.DETERMINISTIC else "rollout"
-        if which == "eval":  # the mean policies (*B, 1, d, p): N episodes each
-            theta = theta.expand(*theta.shape[:-3], self.eval_episodes, *theta.shape[-2:])
+        """The rollouts: ``theta`` ``(*B, H, d, p)`` -> ``[*B, H, T]`` on the rollout env or the pool."""
+        return self._play(theta, "rollout")
+
+    def evaluate(self, mean: Tensor) -> TensorDictBase:
+        """The mean policies' evaluation: ``mean`` ``(*B, d, p)`` -> ``[*B, N, T]``, ``N =
+        eval_episodes`` episodes each on the evaluation env."""
+        return self._play(mean.unsqueeze(-3).expand(*mean.shape[:-2], self.eval_episodes, *mean.shape[-2:]), "eval")
+
+    @torch.no_grad()
+    def _play(self, theta: Tensor, which: str) -> TensorDictBase:
         lead, (d, p) = theta.shape[:-2], theta.shape[-2:]
         device = self.envs["eval"].device
         rows = theta.reshape(-1, d, p).to(dtype=self.dtype, device=device)  # the search may live elsewhere

@@ -9,9 +9,10 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from ..functional import ars_update
+from .base import NoOptions, SearchSettings
 from .gaussian import GaussianSearch
 
-__all__ = ["ARSSearch", "DEFAULT_STEP_RATIO"]
+__all__ = ["ARSSearch", "DEFAULT_STEP_RATIO", "build_ars"]
 
 #: The default step size ``alpha`` as a multiple of the exploration ``nu``. The paper tunes
 #: both per task (``alpha / nu`` from about 0.4 to 2.7 in its MuJoCo settings). ``alpha = nu``
@@ -75,3 +76,11 @@ class ARSSearch(GaussianSearch):
         returns, N = self.returns(td), self.directions
         self._mean = ars_update(self._mean, delta, returns[..., :N], returns[..., N:], top=self.top,
                                 step_size=self.step_size)
+
+
+def build_ars(s: SearchSettings, o: NoOptions) -> ARSSearch:
+    """ARS V2-t: ``N = H / 2`` antithetic pairs, exploration ``nu = sqrt(s0)`` (fixed), step
+    ``alpha = nu / 4`` (:data:`DEFAULT_STEP_RATIO`), the top ``b = k / 2`` directions (``k``
+    elites of ``H`` rollouts: the same share), ``b = N / 2`` without ``elites``."""
+    top = None if s.elites is None else max(1, min(s.rollouts // 2, s.elites // 2))
+    return ARSSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, top=top, seed=s.seed)

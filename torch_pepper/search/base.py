@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-__all__ = ["PeerSearch", "Search", "SearchSettings", "check_elites", "check_initial_variance", "checked_returns",
+__all__ = ["NoOptions", "PeerSearch", "Search", "SearchSettings", "check_elites", "check_initial_variance", "checked_returns",
            "episode_returns"]
 
 
@@ -35,10 +35,11 @@ def check_initial_variance(algorithm: str, s0: float, meaning: str = "") -> None
         raise ValueError(f"{algorithm} needs a positive finite initial variance s0{meaning}, got {s0!r}")
 
 
-def check_elites(elites: int | None, rollouts: int) -> None:
-    """A ValueError unless ``elites`` is None or a whole number ``1 <= k <= H`` (``rollouts``)."""
-    if elites is not None and not (isinstance(elites, int) and 1 <= elites <= rollouts):
-        raise ValueError(f"elites k={elites} must be between 1 and the number of rollouts H={rollouts}")
+def check_elites(elites: int | None, rollouts: int, owner: str = "") -> None:
+    """A ValueError unless ``elites`` is None or a whole number ``1 <= k <= H`` (``rollouts``);
+    the message names ``owner`` (e.g. ``"RunConfig."``) before ``elites``."""
+    if elites is not None and (isinstance(elites, bool) or not (isinstance(elites, int) and 1 <= elites <= rollouts)):
+        raise ValueError(f"{owner}elites k={elites} must be between 1 and the number of rollouts H={rollouts}")
 
 
 def checked_returns(td: TensorDictBase, batch_shape: Sequence[int], rollouts: int, dtype: torch.dtype) -> Tensor:
@@ -47,6 +48,11 @@ def checked_returns(td: TensorDictBase, batch_shape: Sequence[int], rollouts: in
     if not torch.isfinite(returns).all():
         raise ValueError("returns contain NaN or infinite values: the rollout data is broken")
     return returns
+
+
+def _elites_or(self, default: int) -> int:
+    """``self.elites``, or ``default`` where it is None (the searches' and the settings' method)."""
+    return default if self.elites is None else self.elites
 
 
 class Search(abc.ABC):
@@ -143,9 +149,7 @@ class PeerSearch(Search):
         """``*B``, the learners."""
         return self.shape[:-2]
 
-    def elites_or(self, default: int) -> int:
-        """:attr:`elites`, or ``default`` where it is None."""
-        return default if self.elites is None else self.elites
+    elites_or = _elites_or
 
     def ask(self) -> Tensor:
         theta, self._pending = self._sample()
@@ -173,52 +177,26 @@ class PeerSearch(Search):
         ``pending``."""
 
 
-def _positive_finite(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-
-
 @dataclass(frozen=True)
 class SearchSettings:
-    """The settings every algorithm's builder receives (the baselines are never weakened:
-    they get the same rollouts, elites and initial exploration).
+    """The settings every algorithm shares (the baselines are never weakened: they get the
+    same rollouts, elites and initial exploration); an algorithm's own options are its
+    entry's ``options`` class (:class:`~torch_pepper.search.Algorithm`).
 
     Attributes:
         action_dim, feature_dim: ``d``, ``p``.
         batch_shape: ``*B``, the independent learners (trials).
-        rollouts: ``H`` per iteration. elites: ``k``, the best rollouts an update uses, or
-            None for the algorithm's own default (REPS: every rollout; top-k: ``H / 2``;
-            CMA-ES: pycma's ``popsize // 2``).
-        init_variance: ``s0`` per parameter (rad^2).
-        latent_dim: PePPER's ``n`` or ``"auto"``.
-        temperature: ``lambda`` of the reward transform ``exp(-lambda cost)``, None if the
-            rewards are already >= 0.
-        variance_floor: lower bound of every exploration variance after an update.
-        estep: PePPER's E-step order, ``"new-mean"`` or ``"old-mean"``.
-        weighting: how the EM searches weigh their rollouts: ``"topk"`` (the thesis: the
-            ``k`` best, by reward-to-go; rewards must be ``>= 0`` or pass through
-            ``temperature``) or ``"reps"`` (episode-based REPS under the KL bound ``epsilon``:
-            returns of any sign and scale). ``pepper-adaptive`` and CMA-ES keep their own.
-        epsilon: the REPS KL bound of ``weighting="reps"``.
-        space: where the EM searches fit their exploration: ``"action"`` (the thesis's: every
-            step's action ``a_t = Theta phi_t`` is a sample) or ``"parameter"`` (each rollout's
-            recorded ``Theta_h``, its columns the samples: for features that differ between
-            rollouts, such as observations), see :class:`~torch_pepper.PePPERLoss`.
-        step_size: ``pepper-adaptive``'s step-size rule on top of EM: ``"csa"`` (cumulative
-            step-size adaptation, its default) or None (EM alone, its behaviour before CSA),
-            see :class:`~torch_pepper.PePPERLoss`.
-        exploration_centre: where ``pepper-adaptive`` measures the exploration from, the old
-            mean's share ``c`` of ``(1 - c) M' + c M_old``; None for its default
-            (:data:`~torch_pepper.search.ADAPTIVE_CENTRE`), see :class:`~torch_pepper.PePPERLoss`.
-        mirrored: whether ``pepper-adaptive`` draws its rollouts in mirrored pairs
-            (``Theta = M +- X``, see :class:`~torch_pepper.search.EMSearch`); None for its
-            default (:data:`~torch_pepper.search.ADAPTIVE_MIRRORED`).
-        credit: how REPS credits the steps of a rollout (``pepper-adaptive``):
-            ``"episode"`` for tasks with dynamics, ``"features"`` for tasks whose step reward
-            depends on that step's action alone (see :class:`~torch_pepper.PePPERLoss`).
+        rollouts: ``H`` per iteration, ``>= 1``.
+        elites: ``k``, ``1 <= k <= H``, the best rollouts an update uses, or None for the
+            algorithm's own default (REPS: every rollout; top-k: ``H / 2``; CMA-ES: pycma's
+            ``popsize // 2``).
+        init_variance: ``s0`` per parameter, positive and finite.
         mean0: optional ``(*B, d, p)`` initial mean (default zero).
-        seed: of the search's generator.
+        seed: of the search's random draws.
         dtype, device: of the search's tensors.
+
+    Raises:
+        ValueError: ``rollouts``, ``elites`` or ``init_variance`` out of range.
     """
 
     action_dim: int
@@ -227,31 +205,18 @@ class SearchSettings:
     rollouts: int
     elites: int | None
     init_variance: float
-    latent_dim: int | str = 1
-    temperature: float | None = None
-    variance_floor: float = 1e-6
-    estep: str = "new-mean"
-    weighting: str = "topk"
-    epsilon: float = 1.0
-    space: str = "action"
-    step_size: str | None = "csa"
-    exploration_centre: float | None = None
-    mirrored: bool | None = None
-    credit: str = "episode"
     mean0: Tensor | None = None
     seed: int = 0
     dtype: torch.dtype = torch.float32
     device: torch.device | str | None = None
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.rollouts, int) and self.rollouts >= 1):
+        if isinstance(self.rollouts, bool) or not (isinstance(self.rollouts, int) and self.rollouts >= 1):
             raise ValueError(f"rollouts H must be a whole number >= 1, got {self.rollouts!r}")
         check_elites(self.elites, self.rollouts)
-        _positive_finite("init_variance", self.init_variance)
+        check_initial_variance("the search", self.init_variance)
 
-    def elites_or(self, default: int) -> int:
-        """:attr:`elites`, or ``default`` where it is None."""
-        return default if self.elites is None else self.elites
+    elites_or = _elites_or
 
     def initial_mean(self) -> Tensor:
         """``(*B, d, p)``: :attr:`mean0`, or zeros."""
@@ -259,3 +224,8 @@ class SearchSettings:
             return self.mean0
         return torch.zeros(*self.batch_shape, self.action_dim, self.feature_dim, dtype=self.dtype,
                            device=self.device)
+
+
+@dataclass(frozen=True)
+class NoOptions:
+    """The options of an algorithm that has none beyond :class:`SearchSettings`."""

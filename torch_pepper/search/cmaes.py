@@ -10,9 +10,9 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-from .base import PeerSearch, checked_returns
+from .base import NoOptions, PeerSearch, SearchSettings, checked_returns
 
-__all__ = ["CMAESSearch"]
+__all__ = ["CMAESSearch", "build_cmaes"]
 
 _NUMPY_GLOBAL = "numpy.random global RandomState"
 
@@ -162,3 +162,10 @@ def _covariance(es) -> np.ndarray:
     if C is not None:
         return C
     return np.diag(np.broadcast_to(np.asarray(es.sigma_vec.scaling, dtype=float), (es.N,)) ** 2)
+
+
+def build_cmaes(s: SearchSettings, o: NoOptions, *, diagonal: bool = False) -> CMAESSearch:
+    """CMA-ES (pycma; ``diagonal``: sep-CMA-ES), ``elites`` its ``CMA_mu`` (None: pycma's own
+    default, ``popsize // 2``)."""
+    return CMAESSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, elites=s.elites,
+                       seed=s.seed, diagonal=diagonal)

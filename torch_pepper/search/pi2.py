@@ -4,14 +4,18 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from types import MappingProxyType
+
 import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
 from ..functional import pi2, valid_mask
+from .base import SearchSettings
 from .gaussian import GaussianSearch, check_eliteness
 
-__all__ = ["PI2Search"]
+__all__ = ["PI2Options", "PI2Search", "PI2_COVARIANCES", "PI2_CREDITS", "build_pi2"]
 
 
 def _factor(cov: Tensor) -> Tensor:
@@ -116,3 +120,32 @@ class PI2Search(GaussianSearch):
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
         self._L = _factor(self.cov)
+
+
+#: PI^2's credit for each task credit: on a task whose step reward depends on that step's
+#: action alone (``"features"``), each step's own cost (``"step"``), the stronger of the two
+#: on the arm at every initial variance (docs/design.md section 7).
+PI2_CREDITS = MappingProxyType({"features": "step"})
+#: PI^2's covariance for each of its credits: the paper's temporal average where every step's
+#: probability rests on that step's own cost, the first step's (the whole episode's
+#: cost-to-go) under episode credit; each the stronger where measured (docs/design.md section 7).
+PI2_COVARIANCES = MappingProxyType({"episode": "first", "features": "average", "step": "average"})
+
+
+@dataclass(frozen=True)
+class PI2Options:
+    """PI^2's options: the task's ``credit`` (mapped by :data:`PI2_CREDITS`) and
+    ``variance_floor``."""
+
+    credit: str = "episode"
+    variance_floor: float = 1e-6
+
+
+def build_pi2(s: SearchSettings, o: PI2Options) -> PI2Search:
+    """PI^2-CMA with its paper's eliteness h = 10 over all rollouts, credited as
+    :data:`PI2_CREDITS` says, its covariance as :data:`PI2_COVARIANCES` says (``elites`` does
+    not apply)."""
+    credit = PI2_CREDITS.get(o.credit, o.credit)
+    return PI2Search(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts, credit=credit,
+                     covariance=PI2_COVARIANCES.get(credit, "average"), variance_floor=o.variance_floor,
+                     seed=s.seed)

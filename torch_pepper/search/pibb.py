@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
 from ..functional import pibb_update, pibb_weights
+from .base import SearchSettings
 from .gaussian import GaussianSearch, check_eliteness
 
-__all__ = ["PIBBSearch"]
+__all__ = ["PIBBOptions", "PIBBSearch", "build_pibb"]
 
 
 class PIBBSearch(GaussianSearch):
@@ -44,3 +47,16 @@ class PIBBSearch(GaussianSearch):
     def _update(self, td: TensorDictBase, theta: Tensor) -> None:
         weights = pibb_weights(self.returns(td), self.eliteness)
         self._mean, self.var = pibb_update(theta, weights, self._mean, self.floor)
+
+
+@dataclass(frozen=True)
+class PIBBOptions:
+    """PI^BB's option: ``variance_floor``, the lower bound of its variances."""
+
+    variance_floor: float = 1e-6
+
+
+def build_pibb(s: SearchSettings, o: PIBBOptions) -> PIBBSearch:
+    """PI^BB with its paper's eliteness h = 10 over all rollouts (``elites`` does not apply)."""
+    return PIBBSearch(s.initial_mean(), init_variance=s.init_variance, rollouts=s.rollouts,
+                      variance_floor=o.variance_floor, seed=s.seed)

@@ -84,7 +84,7 @@ class Fig410Recorder(IterationHook):
         }
 
 
-def make_task(recorder: Fig410Recorder | None = None, device="cpu", temperature: float | None = None) -> Task:
+def make_task(recorder: Fig410Recorder | None = None, device="cpu") -> Task:
     return Task(
         name="bukin",
         env=BukinEnv(device=device, dtype=torch.float64),
@@ -92,7 +92,6 @@ def make_task(recorder: Fig410Recorder | None = None, device="cpu", temperature:
         feature_dim=1,
         metrics=metrics,
         mean0=initial_means,
-        temperature=TASKS["bukin"].defaults["temperature"] if temperature is None else temperature,
         on_iteration=recorder,
         # float64: on the ridge, float32 rounding of y - 0.01 x^2 alone gives f ~ 0.03
         dtype=torch.float64,
@@ -103,7 +102,7 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, c
     """``torch-pepper bukin``: results.json, ``fig410_<algo>.png`` and (if the latent dim
     changed) latent_dim.png in ``out``, all written after the run, also on a resume.
 
-    ``cfg.extra["temperature"]`` is lambda (default ``TASKS["bukin"].defaults["temperature"]``).
+    ``cfg.temperature`` is lambda (None: ``TASKS["bukin"].defaults["temperature"]``).
     ``logger``: a torchrl logger of the per-iteration metrics (:mod:`torch_pepper.experiment.loggers`), or None.
     ``cluster``: the algorithms (and trial ranges) as Ray tasks on that cluster.
     """
@@ -113,9 +112,10 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, c
     from ..experiment import run_task
 
     recorder = Fig410Recorder(trial=0, elites=cfg.elites)
-    temperature = cfg.extra.setdefault("temperature", TASKS["bukin"].defaults["temperature"])
-    build = partial(make_task, Fig410Recorder(trial=0, elites=cfg.elites), device=cfg.device, temperature=temperature)
-    results = run_task(make_task(recorder, device=cfg.device, temperature=temperature), cfg, Path(out),
+    if cfg.temperature is None:
+        cfg.temperature = TASKS["bukin"].defaults["temperature"]
+    build = partial(make_task, Fig410Recorder(trial=0, elites=cfg.elites), device=cfg.device)
+    results = run_task(make_task(recorder, device=cfg.device), cfg, Path(out),
                        progress=progress, resume=resume, logger=logger, make_task=build, cluster=cluster)
     from ..plotting import plot_fig410, plot_latent_dims
 
