@@ -11,31 +11,19 @@ aligned episodes ``[*B, H, T]`` with the steps after each episode's end masked
 from __future__ import annotations
 
 import math
-import pickle
 import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.envs import EnvBase
 
-from ..rollouts.setup import (
-    FeaturedEnvPlayers,
-    make_checked,
-    takes_num_envs,
-    build_envs,
-    default_init_variance,
-    env_name,
-    episode_length,
-    mean_square_norm,
-    probe_length,
-)
-from ..envs.feature_transforms import TimeFeatures, find_transform, statistics, with_features
+from ..envs.errors import EnvSetupError
+from ..envs.feature_transforms import statistics
 from ..rollouts.env_episodes import EnvEpisodes
-from ..rollouts.passes import EnvSetupError, action_dim, flat_batch
+from ..rollouts.setup import EnvSetup
 from ..functional import valid_mask
 from .config import RunConfig
 from .run import run_task
@@ -143,119 +131,40 @@ def train(
     elif positional or settings:
         raise ValueError(f"train takes its settings as config= or as keywords, not both: drop "
                          f"{', '.join([*positional, *settings])} or put them into the TrainConfig")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a whole number >= 1, got {workers!r}")
-    spread = cluster is not None or workers > 1
-    if spread:
-        _check_spread(make_env, cluster)
-        env, eval_base = None, make_checked(make_env, config.trials)  # the rollouts' envs live in the workers
-        first = eval_base
-    else:
-        env, eval_base, first = build_envs(make_env, config.trials, config.rollouts)
-    pool = None
-    try:
-        spread_over = (lambda players: _pool(players, workers, cluster)) if spread else None
-        task, cfg, layout, pool = _env_task(make_env, env, eval_base, first, config, name, extra, spread_over)
+    c = config
+    with EnvSetup(make_env, features=c.features, trials=c.trials, rollouts=c.rollouts, seed=c.seed,
+                  max_steps=c.max_steps, eval_episodes=c.eval_episodes, common_starts=c.common_starts,
+                  num_features=c.num_features, observation_keys=c.observation_keys, workers=workers,
+                  cluster=cluster) as envs:
+        cfg = _run_config(envs, c, extra)
+        task = Task(name=name or envs.name, env=envs.episodes, action_dim=envs.action_dim,
+                    feature_dim=envs.feature_dim, metrics=_metrics, on_iteration=_EnvState(envs.episodes),
+                    dtype=torch.float64)
         with tempfile.TemporaryDirectory(prefix="torch-pepper-") as scratch:
             folder = Path(scratch if out is None else out)
             with locked_folder(folder):  # policies.pt too
                 results = run_task(task, cfg, folder, progress=progress, logger=logger, resume=resume)
                 if out is not None:
-                    policies = {a: dict(v, **layout) for a, v in task.on_iteration.policies.items()}
+                    policies = {a: dict(v, **envs.layout) for a, v in task.on_iteration.policies.items()}
                     atomic_save(lambda path: torch.save(policies, path), folder / "policies.pt")
         return results
-    finally:
-        if pool is not None:
-            pool.close()
-        for e in {id(x): x for x in (env, eval_base, first) if x is not None}.values():
-            e.close(raise_if_closed=False)
 
 
-def _check_spread(make_env: Callable[..., EnvBase], cluster: str | None) -> None:
-    """Refuse what the workers cannot build, before any env is."""
-    if cluster is not None:
-        from ..cluster import check_cluster
-
-        check_cluster(cluster)
-    if not takes_num_envs(make_env):
-        raise ValueError("train(workers > 1 or cluster=...) builds make_env(num_envs=m) in each worker: give a "
-                         "make_env that takes num_envs (e.g. torch_pepper.envs.GymFactory(env_id)), or workers=1")
-    if cluster is None:  # Ray ships make_env with cloudpickle, which takes lambdas too
-        try:
-            pickle.dumps(make_env)
-        except Exception as exc:
-            raise ValueError(f"train(workers > 1) sends make_env to worker processes, and it does not pickle "
-                             f"({type(exc).__name__}: {exc}): give a module-level function, a functools.partial "
-                             "of one, or torch_pepper.envs.GymFactory(env_id), not a lambda or a local "
-                             "function") from None
-
-
-def _pool(players: FeaturedEnvPlayers, workers: int, cluster: str | None):
-    """The workers that play the rollouts: local processes, or Ray actors of ``cluster``."""
-    from ..pools.players import PlayerPool
-    from ..pools.ray_players import RayPlayerPool
-
-    if cluster is None:
-        return PlayerPool(workers, players, label="train")
-    return RayPlayerPool(cluster, None if workers == 1 else workers, players, label="train")
-
-
-def _episode_steps(make_env: Callable[..., EnvBase], first: EnvBase, config: TrainConfig) -> int:
-    """``T``: ``max_steps``, the env's own time limit, or (time features alone) a probe's."""
-    T = config.max_steps if config.max_steps is not None else episode_length(first)
-    if T is None and config.features == "time":
-        T = probe_length(make_env)
-    if T is None:
-        raise EnvSetupError("the env has no time limit of its own", "max_steps", "T (the episode length)")
-    if isinstance(T, bool) or not isinstance(T, int) or T < 1:
-        raise ValueError(f"max_steps must be a whole number >= 1, got {T!r}")
-    return T
-
-
-def _env_task(make_env, env: EnvBase | None, eval_base: EnvBase, first: EnvBase, config: TrainConfig,
-              name: str | None, extra: dict | None, spread_over: Callable | None = None) -> tuple[Task, RunConfig, dict, Any]:
-    """The task of the envs, the run's configuration, the feature layout that ``policies.pt``
-    records beside each mean policy, and the pool of workers that play the rollouts
-    (``env`` None: ``spread_over(build)`` makes it from the builder of their players; else None)."""
-    c = config
-    T, label = _episode_steps(make_env, first, c), env_name(first)
-    for e in (env, eval_base):
-        if e is not None:
-            flat_batch(e)  # refuses more than one batch dim
-    # the passes stop at T themselves: a StepCounter is needed only for the time features
-    transform = dict(max_steps=T if "time" in c.features else None, num_features=c.num_features,
-                     observation_keys=c.observation_keys)
-    eval_env = with_features(eval_base, c.features, **transform)
-    rollout_env = eval_env if env is eval_base else None if env is None else with_features(env, c.features, **transform)
-    action_spec = eval_env.action_spec
-    if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
-        raise EnvSetupError(f"train needs continuous actions; {label} has {type(action_spec).__name__} "
-                            f"actions of dtype {action_spec.dtype}")
-    d, p = action_dim(eval_env), eval_env.observation_spec["features"].shape[-1]
-    pool = None if env is not None else spread_over(FeaturedEnvPlayers(make_env, c.features, transform, T, c.common_starts))
-    episodes = EnvEpisodes(rollout_env, eval_env, max_steps=T, groups=c.trials, seed=c.seed,
-                           eval_episodes=c.eval_episodes, common_starts=c.common_starts, pool=pool)
-    obs, time = episodes.observation["rollout"], find_transform(eval_env, TimeFeatures)
-    init_variance = c.init_variance
-    if init_variance is None:
-        init_variance = default_init_variance(mean_square_norm(time, obs), episodes.bounds)
-    cfg = RunConfig(
+def _run_config(envs: EnvSetup, c: TrainConfig, extra: dict | None) -> RunConfig:
+    """The run's configuration: ``c`` with what is derived from the envs (``T``, ``p``, and by
+    default ``latent_dim = ceil(d / 2)`` and the initial variance)."""
+    d = envs.action_dim
+    latent_dim = math.ceil(d / 2) if c.latent_dim is None else c.latent_dim
+    if isinstance(latent_dim, int) and latent_dim > d:
+        raise EnvSetupError(f"latent_dim {latent_dim} exceeds the env's {d} action dims; give 1 to {d} or 'auto'")
+    return RunConfig(
         algos=c.algos, trials=c.trials, iterations=c.iterations, rollouts=c.rollouts, elites=c.elites,
-        latent_dim=math.ceil(d / 2) if c.latent_dim is None else c.latent_dim, init_variance=init_variance,
+        latent_dim=latent_dim, init_variance=envs.default_init_variance() if c.init_variance is None else c.init_variance,
         seed=c.seed, device=c.device, variance_floor=c.variance_floor, checkpoint_every=c.checkpoint_every,
         estep=c.estep, weighting=c.weighting, temperature=c.temperature, space=c.space,
-        extra={"env": label, "features": c.features, "max_steps": T, "feature_dim": p,
+        extra={"env": envs.name, "features": c.features, "max_steps": envs.T, "feature_dim": envs.feature_dim,
                "eval_episodes": c.eval_episodes, "common_starts": c.common_starts, **(extra or {})},
     )
-    if isinstance(cfg.latent_dim, int) and cfg.latent_dim > d:
-        raise EnvSetupError(f"latent_dim {cfg.latent_dim} exceeds the env's {d} action dims; give 1 to {d} or 'auto'")
-    task = Task(name=name or label, env=episodes, action_dim=d, feature_dim=p, metrics=_metrics,
-                on_iteration=_EnvState(episodes), dtype=torch.float64)
-    layout = dict(features=c.features, max_steps=T, env=label, num_features=None if time is None else time.num_features,
-                  observation_keys=None if obs is None else list(obs.in_keys),
-                  action_shape=tuple(action_spec.shape[len(eval_base.batch_size):]), action_dtype=action_spec.dtype,
-                  bounds=episodes.bounds)
-    return task, cfg, layout, pool
 
 
 def _metrics(td: TensorDictBase, search) -> dict[str, Tensor]:
