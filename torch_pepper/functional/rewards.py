@@ -114,7 +114,7 @@ def reward_scale(r: Tensor, dims: tuple[int, ...] = (-2, -1), *, headroom: int =
     Every EM update is invariant to scaling one learner's rewards by a positive number, and
     a power of two scales IEEE floats exactly (for normal numbers): the scaled update is the
     same, bit for bit, but rewards near the dtype's limits (float32 rewards ~1e38, whose
-    reward-to-go overflows, or ~1e-40, whose weighted sums underflow) no longer turn the
+    reward-to-go overflows, or ~1e-40, whose weighted sums underflow) do not turn the
     update into NaN. The scale is ``f^2``, applied as two multiplications because ``f^2``
     itself may not be representable. Within ``2^+-headroom`` (float32 keeps ample range for
     the weighted sums there) nothing is scaled, so ordinary runs are untouched.

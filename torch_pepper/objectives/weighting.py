@@ -49,7 +49,7 @@ class TopK(RolloutWeighting):
     (:func:`~torch_pepper.functional.exp_reward`; the rewards are then signed). The rewards
     are then put in a safe scale (:func:`~torch_pepper.functional.reward_scale`, an exact
     power of two, 1 for ordinary rewards): the update is invariant to it, and float32
-    rewards near the dtype's limits no longer overflow or underflow the weighted sums.
+    rewards near the dtype's limits do not overflow or underflow the weighted sums.
     """
 
     def __init__(self, temperature: float | None) -> None:

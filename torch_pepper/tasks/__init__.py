@@ -244,10 +244,7 @@ BUKIN = TaskSpec(
         # A numerical floor only (std 1e-14, a few of float64's steps at |x| = 15): on the
         # ridge f = 100 sqrt(|dy|), so the mean's f measures how far across the ridge the
         # exploration has narrowed, and any floor that binds sets it. The library's default
-        # 1e-6 (std 1e-3) holds f near 3; 1e-12 (std 1e-6), this task's default before,
-        # still held the across-ridge part of f at 0.01-0.03 for every algorithm that
-        # applies the floor (pycma's CMA-ES has none). From 1e-20 to 1e-34 the median f of
-        # pepper, pepper-adaptive, pibb and pi2 moves by at most 2e-4 (seed 0).
+        # 1e-6 (std 1e-3) holds f near 3 (docs/design.md section 8 gives what other floors hold).
         variance_floor=1e-28,
         # lambda of the reward exp(-lambda f), through the library's log-space transform:
         # within the 5 elites the weights then still tell samples apart on the ridge
