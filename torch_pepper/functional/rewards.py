@@ -7,6 +7,7 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "check_episode_starts",
     "check_rewards",
     "valid_mask",
     "reward_to_go",
@@ -207,3 +208,28 @@ def _total_weight(Q: Tensor) -> Tensor:
             "smaller temperature, or a cost through exp_reward, which cannot underflow"
         )
     return total
+
+
+def check_episode_starts(is_init: Tensor, key="is_init") -> None:
+    """Raise a ``ValueError`` unless every row starts an episode.
+
+    Args:
+        is_init: ``(*R, L)`` bool (or ``(*R, L, 1)``), True on an episode's first step.
+        key: the name the message gives it.
+
+    >>> check_episode_starts(torch.tensor([[True, False], [False, True]]))
+    Traceback (most recent call last):
+    ...
+    ValueError: 1 of 2 rows of the batch do not start an episode ('is_init' is False at step 0) ...
+    """
+    if is_init.dim() >= 2 and is_init.shape[-1] == 1:
+        is_init = is_init.squeeze(-1)
+    late = ~is_init[..., 0].to(torch.bool)
+    if bool(late.any()):
+        raise ValueError(
+            f"{int(late.sum())} of {late.numel()} rows of the batch do not start an episode "
+            f"({key!r} is False at step 0): EM needs each row to start with an episode's first "
+            "step. Collect with reset_at_each_iter=True and frames_per_batch = the env's batch "
+            "numel x T (each row then starts an episode), and do not share the env with another "
+            "collector or an evaluation"
+        )

@@ -14,8 +14,8 @@ from torchrl.objectives import LossModule
 
 from .. import functional as F
 from ..names import SPACES
-from ..rollouts.episode_split import check_episode_starts
 from ..functional.pepper import excited_features
+from ..functional.rewards import check_episode_starts
 from ..modules.policies import THETA_KEY
 from .weighting import make_weighting
 

@@ -15,32 +15,9 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-__all__ = ["split_episodes", "check_episode_starts"]
+from ..functional.rewards import check_episode_starts
 
-
-def check_episode_starts(is_init: Tensor, key: NestedKey = "is_init") -> None:
-    """Raise a ``ValueError`` unless every row starts an episode.
-
-    Args:
-        is_init: ``(*R, L)`` bool (or ``(*R, L, 1)``), True on an episode's first step.
-        key: the name the message gives it.
-
-    >>> check_episode_starts(torch.tensor([[True, False], [False, True]]))
-    Traceback (most recent call last):
-    ...
-    ValueError: 1 of 2 rows of the batch do not start an episode ('is_init' is False at step 0) ...
-    """
-    if is_init.dim() >= 2 and is_init.shape[-1] == 1:
-        is_init = is_init.squeeze(-1)
-    late = ~is_init[..., 0].to(torch.bool)
-    if bool(late.any()):
-        raise ValueError(
-            f"{int(late.sum())} of {late.numel()} rows of the batch do not start an episode "
-            f"({key!r} is False at step 0): EM needs each row to start with an episode's first "
-            "step. Collect with reset_at_each_iter=True and frames_per_batch = the env's batch "
-            "numel x T (each row then starts an episode), and do not share the env with another "
-            "collector or an evaluation"
-        )
+__all__ = ["split_episodes"]
 
 
 def _next_at_or_after(flag: Tensor) -> Tensor:
