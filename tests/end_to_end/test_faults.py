@@ -23,9 +23,7 @@ from tests.helpers import (
     small_config,
     temporaries,
 )
-from torch_pepper.envs.nao import (
-    NaoRolloutPool,
-)
+from torch_pepper.rollouts.nao import NaoRolloutPool
 from torch_pepper.pools.players import PlayerPool
 from torch_pepper.experiment import IterationHook, RunConfig, run_task, storage
 from torch_pepper.tasks import TASKS
