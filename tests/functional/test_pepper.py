@@ -75,9 +75,10 @@ def test_e_step_equals_gaussian_conditional_from_joint_covariance():
 
 def test_float32_e_step_with_a_variance_floor_far_below_the_exploration_matches_float64():
     """W's columns nearly collinear and D at 1e-12 against W ~ 1e-2: float32's P = I + W^T D^-1 W
-    loses the I (for some learners its Cholesky fails, for others it is inaccurate). Those
-    learners are computed in float64; an ordinary learner in the same batch keeps float32's
-    own result bit for bit."""
+    loses the I to rounding (its diagonal ~ 1e9, where float32's spacing is ~ 100), so P's
+    Cholesky factor, where LAPACK finds one at all, carries no trace of the I. Those learners
+    are computed in float64; an ordinary learner in the same batch keeps float32's own result
+    bit for bit."""
     g = torch.Generator().manual_seed(0)
     B, d, n, N = 9, 26, 4, 30
     W = 1e-2 * torch.randn(B, d, n, generator=g, dtype=torch.float64)
@@ -87,15 +88,26 @@ def test_float32_e_step_with_a_variance_floor_far_below_the_exploration_matches_
     D[-1] = 1e-2  # the ordinary learner
     r = 1e-2 * torch.randn(B, N, d, generator=g, dtype=torch.float64)
     W32, D32, r32 = W.float(), D.float(), r.float()
-    P32 = torch.eye(n) + W32.transpose(-1, -2) @ (W32 / D32.unsqueeze(-1))
-    assert bool((torch.linalg.cholesky_ex(P32).info != 0).any())  # the case exists in float32
+    # the case exists in every IEEE float32: diag(W^T D^-1 W) > 2^25 (computed in float64, no
+    # BLAS involved), so 1 is under half of float32's spacing there and I + W^T D^-1 W rounds
+    # to W^T D^-1 W; the E-step's own test (eps * max diag P > E_STEP_ROUNDING) flags exactly
+    # those learners
+    G_diag = (W32.double() ** 2 / D32.double().unsqueeze(-1)).sum(-2)  # (B, n)
+    assert bool((G_diag[:-1] > 2.0**25).all()) and bool((G_diag[-1] < 1.0).all())
+    assert bool((torch.tensor(1.0) + G_diag[:-1].float() == G_diag[:-1].float()).all())
+    rounding = torch.finfo(torch.float32).eps * (1.0 + G_diag.amax(-1))  # (B,)
+    assert bool((rounding[:-1] > F.E_STEP_ROUNDING).all()) and rounding[-1] < 1e-3 * F.E_STEP_ROUNDING
     Ez, C = F.pepper_e_step(r32, W32, D32)
     Ez64, C64 = F.pepper_e_step(r32.double(), W32.double(), D32.double())
     assert Ez.dtype == C.dtype == torch.float32
     assert torch.allclose(Ez.double(), Ez64, rtol=1e-5, atol=1e-6 * Ez64.abs().max())
     assert torch.allclose(C.double(), C64, rtol=1e-5, atol=1e-6)
-    alone = F.pepper_e_step(r32[-1:], W32[-1:], D32[-1:])
-    assert torch.equal(Ez[-1:], alone[0]) and torch.equal(C[-1:], alone[1])
+    # the ordinary learner: float32's result in a batch of the same shape where no learner
+    # needs float64 (the same BLAS calls, so bit for bit whatever the CPU picks)
+    W_ok, D_ok = W32.clone(), D32.clone()
+    W_ok[:-1], D_ok[:-1] = W32[-1], D32[-1]
+    plain = F.pepper_e_step(r32, W_ok, D_ok)
+    assert torch.equal(Ez[-1], plain[0][-1]) and torch.equal(C[-1], plain[1][-1])
 
 
 def test_unexcited_feature_keeps_its_old_mean_exactly():
