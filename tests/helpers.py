@@ -8,6 +8,8 @@ import contextlib
 import json
 import multiprocessing
 import os
+import subprocess
+import time
 from pathlib import Path
 
 import torch
@@ -119,6 +121,24 @@ def killed_while_publishing(name: str, n: int, fn) -> None:
     proc.start()
     proc.join()
     assert proc.exitcode == KILLED, f"the run ended before its {n}-th {name}: make it longer"
+
+
+def signal_at_checkpoint(proc: subprocess.Popen, ckpt: Path, algo: str, iteration: int, signum: int) -> None:
+    """Send ``signum`` to the command ``proc`` once its checkpoint ``ckpt`` holds ``algo`` at
+    ``iteration`` or later (its next iteration under way), and wait for it to end."""
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            state = torch.load(ckpt, weights_only=False)
+        except (FileNotFoundError, EOFError, RuntimeError):
+            state = None
+        cur = state and state.get("current", state)
+        if cur and cur["algo"] == algo and cur["iteration"] >= iteration:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before the signal: make it longer"
+    proc.send_signal(signum)
+    proc.wait(timeout=60)
 
 
 def _hold(folder: Path, held, release) -> None:

@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 import torch
@@ -17,6 +16,7 @@ from tests.helpers import (
     QUIET,
     Interrupt,
     config,
+    signal_at_checkpoint,
     small_config,
     strip_seconds,
     temporaries,
@@ -79,19 +79,7 @@ def test_killed_command_resumes_to_the_uninterrupted_result(tmp_path, workers):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     # one process checkpoints the running algorithm in checkpoint.pt, a worker in its own part
     ckpt = tmp_path / "cut" / ("checkpoint.pt" if workers == 1 else "checkpoint.power-diagonal.pt")
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        try:
-            state = torch.load(ckpt, weights_only=False)
-        except (FileNotFoundError, EOFError, RuntimeError):
-            state = None
-        cur = state and state.get("current", state)
-        if cur and cur["algo"] == "power-diagonal" and cur["iteration"] >= 10:
-            break
-        time.sleep(0.02)
-    assert proc.poll() is None, "the run ended before it could be killed: make it longer"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    signal_at_checkpoint(proc, ckpt, "power-diagonal", 10, signal.SIGKILL)
     subprocess.run(cmd + ["arm", "--resume", str(tmp_path / "cut"), "--no-progress", "--logger", "none"],
                    check=True, env=env, capture_output=True)
     full = json.loads((tmp_path / "full" / "results.json").read_text())

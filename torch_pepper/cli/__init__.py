@@ -5,15 +5,21 @@ The commands and their defaults are the task registry, :data:`torch_pepper.tasks
 (the thesis's setups). The arguments are checked before anything heavy is imported: torch
 and the task's simulator are loaded only for the run. Every mistake ends in one line on
 stderr, ``torch-pepper: <what is wrong and what to do>``, with exit code 2 (1 for a failure
-during the run, 130 for an interrupt), and writes nothing.
+during the run, 130 for an interrupt), and writes nothing. ``SIGTERM`` and ``SIGHUP`` stop a
+run as ``SIGINT`` does (the workers shut down, the checkpoint kept, the line that says how to
+resume), with the exit code ``128 + signum`` (143, 129) that shells and schedulers read as
+"terminated by that signal".
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -262,8 +268,42 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(f"{type(exc).__name__}: {exc}".split())
 
 
+class _Terminated(KeyboardInterrupt):
+    """``SIGTERM`` or ``SIGHUP`` during a run, raised where ``SIGINT`` raises ``KeyboardInterrupt``."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+#: The signals that stop a run as ``SIGINT`` does (``SIGHUP``: where the platform has it).
+STOP_SIGNALS = tuple(s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None)) if s is not None)
+
+
+@contextlib.contextmanager
+def _signals_interrupt():
+    """Within: :data:`STOP_SIGNALS` raise :class:`_Terminated` in the main thread; a repeat of
+    one while the run shuts down is ignored (``SIGKILL`` still ends it). The previous handlers
+    are restored after."""
+    def stop(signum, frame):
+        for s in STOP_SIGNALS:
+            signal.signal(s, signal.SIG_IGN)
+        raise _Terminated(signum)
+
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
+        yield
+        return
+    previous = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run a command; returns the exit code (0 done, 2 bad command line, 1 failed run)."""
+    """Run a command; returns the exit code (0 done, 2 bad command line, 1 failed run, 130 after
+    ``SIGINT``, ``128 + signum`` after ``SIGTERM`` or ``SIGHUP``)."""
     started = time.time()
     try:
         args = build_parser().parse_args(argv)
@@ -298,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     options = {o.name: getattr(args, o.name) for o in spec.options if not o.in_config}
     try:
-        with locked_folder(out):  # the figures too: the run's last files
+        with _signals_interrupt(), locked_folder(out):  # the figures too: the run's last files
             run = spec.load()
             logger = make_logger(args.logger, out, spec.name)
             run(cfg, out, progress=not args.no_progress, resume=resume, logger=logger, **options)
@@ -309,9 +349,9 @@ def main(argv: list[str] | None = None) -> int:
         fix = "" if exc.keyword is None else f": give --{exc.keyword.replace('_', '-')} {exc.value}"
         print(f"{PROG}: {' '.join((exc.problem + fix).split())}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM / SIGHUP (_Terminated)
         print(f"{PROG}: interrupted{_what_is_left(spec, out, started, resume)}", file=sys.stderr)
-        return 130
+        return 128 + exc.signum if isinstance(exc, _Terminated) else 130
     except Exception as exc:
         print(f"{PROG}: the run failed: {_one_line(exc)}{_what_is_left(spec, out, started, resume)}",
               file=sys.stderr)
