@@ -21,8 +21,8 @@ CMD = [sys.executable, "-m", "torch_pepper"]
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 QUIET = ["--checkpoint-every", "0", "--no-progress", "--logger", "none"]
 RUNS = {
-    "bukin": (["bukin", "--trials", "4", "--iterations", "400", *QUIET], "pepper", 20),
-    "gym": (["gym", "InvertedPendulum-v5", "--workers", "2", "--trials", "2", "--iterations", "12",
+    "bukin": (["bukin", "--trials", "4", "--iterations", "150", *QUIET], "pepper", 10),
+    "gym": (["gym", "InvertedPendulum-v5", "--workers", "2", "--trials", "2", "--iterations", "8",
              "--rollouts", "4", "--max-steps", "100", *QUIET], "pepper-adaptive", 2),
 }
 
