@@ -14,9 +14,10 @@ def test_floor_survives_float32_and_is_bit_exact_where_the_absolute_floor_domina
     R = torch.rand(3, generator=g) + 0.5
     S = torch.einsum("h,hia,hib->iab", R, e, e) / R.sum()
     eye = torch.eye(8)
-    assert torch.linalg.cholesky_ex(S + 1e-6 * eye).info.item() != 0  # the added floor is lost
+    assert torch.equal(S + 1e-6 * eye, S)  # the added floor is lost to float32's rounding
     floored = F.power_full_update(e, R, floor=1e-6)
     assert torch.linalg.cholesky_ex(floored).info.item() == 0
+    assert (floored.diagonal(dim1=-2, dim2=-1) > S.diagonal(dim1=-2, dim2=-1)).all()  # a floor that survives
     assert (floored - S).abs().max() < 1e-3 * S.abs().max()  # a few ulps, no more
     small = S * 1e-6  # moderate variances: exactly S + floor I, as before
     assert torch.equal(F.floor_covariance(small, 1e-6), small + 1e-6 * eye)
