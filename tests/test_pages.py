@@ -83,3 +83,12 @@ def test_relative_links_and_images_resolve(page):
             continue
         file = target.split("#", 1)[0]
         assert (path.parent / file).exists(), f"{page}: {target} does not resolve"
+
+
+def test_the_readmes_test_command_installs_what_ci_installs():
+    """The README's test line and ``.ci/run`` install the same torch and the same extras."""
+    ci = (ROOT / ".ci" / "run").read_text()
+    (line,) = [x for x in (ROOT / "README.md").read_text().splitlines() if x.endswith("# the tests")]
+    extras = lambda text: re.findall(r'-e "\.\[([^\]]*)\]"', text)  # noqa: E731
+    assert extras(line) == extras(ci) and len(extras(ci)) == 1
+    assert '"torch==2.13.0"' in ci and "torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu" in line
