@@ -4,10 +4,11 @@ task's checkpoints, and the rank) and one picture (each task's normalised score 
 stratified-bootstrap intervals, and their mean over tasks, as rliable draws them).
 
     python benchmarks/league.py [--profile quick|full] [--algos all] [--tasks arm15,bukin,...]
-                                [--out runs/league]
+                                [--out DIR]
 
-Each task is one run of the command line into ``OUT/<task>/`` (``results.json`` as every run
-writes it); a task whose run finished is read back, not rerun, so an interrupted league
+Each task is one run of the command line into ``OUT/<profile>/<task>/`` (``results.json`` as
+every run writes it; ``OUT`` by default ``torch-pepper/league`` in the system's temporary
+folder, outside the checkout); a task whose run finished is read back, not rerun, so an interrupted league
 continues where it stopped. The scores: the mean policy's return (arm, gym), the share of
 trials whose mean policy succeeds (NAO), ``-log10 f`` at the mean (Bukin, where smaller
 ``f`` is better and its orders of magnitude are what differ). A task's normalised score maps the start (the initial mean policy's score, which
@@ -31,6 +32,7 @@ import json
 import math
 import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -235,7 +237,8 @@ def main() -> None:
     ap.add_argument("--profile", choices=sorted(PROFILES), default="quick")
     ap.add_argument("--algos", default="all")
     ap.add_argument("--tasks", default=None, help="comma-separated task names of the profile (default: all)")
-    ap.add_argument("--out", type=Path, default=Path("runs/league"))
+    ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir(), "torch-pepper", "league"),
+                    help="folder of the runs, the table and the picture (default: %(default)s)")
     args = ap.parse_args()
     tasks = list(PROFILES[args.profile])
     if args.tasks:

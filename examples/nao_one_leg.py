@@ -1,6 +1,6 @@
 """NAO learns to stand on its right leg with PePPER, written with the library's public pieces.
 
-    python examples/nao_one_leg.py [--iterations 30] [--workers 2] [--seed 0] [--out runs/nao_one_leg.png]
+    python examples/nao_one_leg.py [--iterations 30] [--workers 2] [--seed 0] [--out FILE]
 
 The loop of ``torch-pepper nao`` (thesis Sec. 4.2), top to bottom: draw 20 rollouts'
 parameters ``Theta_h = M + W Z_h^T + E_h`` (each held for its whole episode), run them in
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,8 +45,8 @@ class Args:
     """pybullet worker processes (1: simulate in this process)"""
     seed: int = 0
     """seed of every random draw"""
-    out: Path = Path("runs", "nao_one_leg.png")
-    """where the final pose goes"""
+    out: Path = Path(tempfile.gettempdir(), "torch-pepper", "nao_one_leg.png")
+    """where the final pose goes (default: the system's temporary folder, outside the checkout)"""
 
 
 def parse_args() -> Args:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 from pathlib import Path
 
 from torch_pepper.plotting.nao import plot_successes
@@ -22,8 +23,8 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path, help="folders of torch-pepper nao runs (or their results.json)")
     ap.add_argument("--algos", default=None, help="comma-separated algorithms to draw (default: all in the runs)")
-    ap.add_argument("--out", type=Path, default=Path("runs", "nao_successes.png"),
-                    help="the figure (default: runs/nao_successes.png)")
+    default = Path(tempfile.gettempdir(), "torch-pepper", "nao_successes.png")
+    ap.add_argument("--out", type=Path, default=default, help=f"the figure (default: {default})")
     args = ap.parse_args(argv)
     results = []
     for run in args.runs:

@@ -4,8 +4,15 @@
 the (signed) returns by REPS and writes ``results.json`` like the command line
 (``torch-pepper gym InvertedPendulum-v5`` is the same run). Needs ``pip install -e ".[gym]"``.
 
-    python examples/own_env.py
+    python examples/own_env.py [OUT]
+
+It writes into ``OUT`` (default: a folder in the system's temporary folder, outside the
+checkout) and prints where.
 """
+
+import sys
+import tempfile
+from pathlib import Path
 
 import torch
 from torchrl.envs import GymEnv
@@ -15,13 +22,15 @@ from torch_pepper.envs import GymFactory
 
 torch.set_num_threads(1)  # small ops stepped one at a time: one thread is fastest
 
+out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(tempfile.gettempdir(), "torch-pepper", "own_env")
 results = train(
     GymFactory("InvertedPendulum-v5"),  # make_env(num_envs=n): Gymnasium's vector env, in torchrl
     algorithm=["pepper", "cmaes"],
     features="observation",  # a linear policy of the normalised state: it reacts to the start state
     iterations=20, rollouts=20, trials=4, seed=0,
-    out="runs/own_env",  # results.json, checkpoint.pt, policies.pt
+    out=out,  # results.json, checkpoint.pt, policies.pt
 )
+print(f"results in {out / 'results.json'}")
 for name, entry in results["algorithms"].items():
     print(f"{name}: mean-policy return {entry['return_mean'][0]:.0f} -> {entry['return_mean'][-1]:.0f}, "
           f"per trial {entry['final']['return']}")
