@@ -15,6 +15,7 @@ import torch
 from torch_pepper.cli import build_parser, main
 from torch_pepper.envs.bukin import BukinEnv
 from torch_pepper.experiment import RunConfig, loggers
+from torch_pepper.plotting.curves import results_table
 from torch_pepper.tasks import TASKS
 
 torch.set_num_threads(1)
@@ -241,9 +242,18 @@ def test_resume_accepts_the_runs_own_options(finished, capsys):
     before = json.loads((finished / "results.json").read_text())
     assert main(["bukin", "--resume", str(finished), "--trials", "2", "--iterations", "3", "--algos", "pepper",
                  "--no-progress", "--logger", "none"]) == 0
-    assert capsys.readouterr().out == f"results in {finished / 'results.json'}\n"
     after = json.loads((finished / "results.json").read_text())
+    assert capsys.readouterr().out == f"{results_table(after)}\nresults in {finished / 'results.json'}\n"
     assert after["algorithms"]["pepper"]["return_mean"] == before["algorithms"]["pepper"]["return_mean"]
+
+
+def test_a_finished_arm_run_prints_its_table_then_where_its_results_are(tmp_path, capsys):
+    out = tmp_path / "arm"
+    assert main(["arm", "--algos", "pepper,cmaes", "--rollouts", "6", "--elites", "3", *TINY, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    table = (out / "table.md").read_text()
+    assert table.startswith("| algorithm | it. 1 |") and "| pepper |" in table and "| cmaes |" in table
+    assert printed == f"{table}\nresults in {out / 'results.json'}\n"
 
 
 def test_a_failing_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):

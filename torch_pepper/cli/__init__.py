@@ -360,6 +360,11 @@ def main(argv: list[str] | None = None) -> int:
     if not results.is_file():
         print(f"{PROG}: the run ended without writing {results}", file=sys.stderr)
         return 1
+    import json
+
+    from ..plotting.curves import results_table
+
+    print(results_table(json.loads(results.read_text())))  # what the arm's table.md holds
     print(f"results in {results}")
     return 0
 
