@@ -2,6 +2,7 @@
 one-line mistakes; the evaluation's mean over its episodes; a killed MuJoCo run resumed."""
 
 import json
+import sys
 
 import pytest
 import torch
@@ -225,3 +226,58 @@ def test_workers_need_a_make_env_they_can_build(tmp_path):
         train(lambda: GymFactory("Pendulum-v1")(), workers=2, iterations=1, progress=False)
     with pytest.raises(ValueError, match="workers must be a whole number"):
         train(GymFactory("Pendulum-v1"), workers=0, iterations=1, progress=False)
+
+
+PLUGIN = '''
+import gymnasium as gym
+import numpy as np
+
+
+class Drift(gym.Env):
+    """A point drifting by its action; no render modes, no render_mode argument."""
+
+    def __init__(self):
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-10.0, 10.0, shape=(2,), dtype=np.float32)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = self.np_random.uniform(-1.0, 1.0, 2).astype(np.float32)
+        return self.x, {}
+
+    def step(self, action):
+        self.x = (self.x + 0.1 * float(action[0])).astype(np.float32)
+        return self.x, -float(abs(self.x).sum()), False, False, {}
+
+
+gym.register("TorchPepperPlugin/Drift-v0", entry_point=Drift, max_episode_steps=10)
+'''
+
+
+@pytest.fixture
+def plugin(tmp_path, monkeypatch):
+    """A module ``tp_test_plugin`` that registers ``TorchPepperPlugin/Drift-v0`` when imported."""
+    folder = tmp_path / "plugin"
+    folder.mkdir()
+    (folder / "tp_test_plugin.py").write_text(PLUGIN)
+    monkeypatch.syspath_prepend(str(folder))
+    yield "TorchPepperPlugin/Drift-v0"
+    gym.registry.pop("TorchPepperPlugin/Drift-v0", None)
+    sys.modules.pop("tp_test_plugin", None)
+
+
+def test_an_env_a_package_registers_on_import_runs_as_module_colon_id_without_frames(tmp_path, plugin, capsys,
+                                                                                       recwarn):
+    args = ["--iterations", "2", "--rollouts", "4", "--trials", "2", "--no-progress", "--logger", "none"]
+    assert main(["gym", plugin, *args, "--out", str(tmp_path / "bare")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Namespace TorchPepperPlugin not found" in err
+    assert f"give MODULE:{plugin}: Gymnasium imports MODULE first." in err
+    env_id, out = f"tp_test_plugin:{plugin}", tmp_path / "drift"
+    assert main(["gym", env_id, *args, "--out", str(out)]) == 0
+    assert capsys.readouterr().err == f"torch-pepper: no frames.png: {env_id} does not render rgb_array frames\n"
+    assert not (out / "frames.png").exists()
+    assert not [w for w in recwarn if "render" in str(w.message)]  # Gymnasium's render-mode warnings
+    assert load_policy(out, "pepper-adaptive").env == env_id  # what a later process can build
+    assert main(["play", str(out), "--render"]) == 2
+    assert capsys.readouterr().err == f"torch-pepper: {env_id} does not render rgb_array frames\n"

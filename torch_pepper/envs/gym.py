@@ -29,7 +29,8 @@ class GymFactory:
     Picklable (``SerialEnv``/``ParallelEnv`` workers can call it).
 
     Args:
-        env_id: a Gymnasium id, e.g. ``"HalfCheetah-v5"`` (MuJoCo ones need the ``[gym]`` extra).
+        env_id: a Gymnasium id, e.g. ``"HalfCheetah-v5"`` (MuJoCo ones need the ``[gym]`` extra),
+            or ``"module:ID"`` for an env that ``module`` registers when imported.
         **make_kwargs: passed to ``gymnasium.make_vec`` (e.g. ``render_mode``).
     """
 
@@ -50,7 +51,11 @@ class GymFactory:
                                    vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
                                    **self.make_kwargs)
         except gym.error.Error as exc:  # an unknown id, a missing dependency (e.g. mujoco)
-            raise EnvSetupError(f"Gymnasium cannot make {self.env_id!r}: {exc}") from exc
+            hint = ""
+            if isinstance(exc, (gym.error.NamespaceNotFound, gym.error.NameNotFound)) and ":" not in self.env_id:
+                hint = (f" If a package registers the env when it is imported, give MODULE:{self.env_id}: "
+                        "Gymnasium imports MODULE first.")
+            raise EnvSetupError(f"Gymnasium cannot make {self.env_id!r}: {str(exc).rstrip()}{hint}") from exc
         # torchrl logs at INFO how it finds the specs of Gymnasium's info entries (a dummy step)
         torchrl_log = logging.getLogger("torchrl")
         level = torchrl_log.level

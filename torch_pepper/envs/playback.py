@@ -14,7 +14,21 @@ import torch
 from ..envs.gym import GymFactory
 from .saved_policy import MeanPolicyActor
 
-__all__ = ["Episode", "play_episodes"]
+__all__ = ["Episode", "NoFramesError", "play_episodes", "renders_rgb_array"]
+
+
+class NoFramesError(ValueError):
+    """Frames were asked of an env that does not render ``rgb_array`` frames."""
+
+
+def renders_rgb_array(env_id: str) -> bool:
+    """Whether ``env_id``'s env lists ``rgb_array`` among its ``render_modes`` (its metadata),
+    asked of a copy built without a render mode (so Gymnasium warns of nothing)."""
+    env = GymFactory(env_id)(num_envs=1)
+    try:
+        return "rgb_array" in (env._env.metadata.get("render_modes") or ())
+    finally:
+        env.close()
 
 
 @dataclass
@@ -36,8 +50,11 @@ def play_episodes(env_id: str, actor: MeanPolicyActor, *, episodes: int, seed: i
     """Play ``actor`` for ``episodes`` episodes of at most ``actor.max_steps`` steps on a fresh
     one-copy ``GymFactory(env_id)`` each (the env ``torch-pepper gym`` trains on), seeded
     ``seed``, ``seed + 1``, ...; with ``frames_at`` (the steps to keep, e.g. ``range(0, T, 4)``),
-    MuJoCo renders offscreen (``MUJOCO_GL=egl`` unless set) and those steps' frames are kept."""
+    MuJoCo renders offscreen (``MUJOCO_GL=egl`` unless set) and those steps' frames are kept; an
+    env that does not render ``rgb_array`` frames raises :class:`NoFramesError` before it plays."""
     os.environ.setdefault("MUJOCO_GL", "egl")
+    if frames_at is not None and not renders_rgb_array(env_id):
+        raise NoFramesError(f"{env_id} does not render rgb_array frames")
     make = GymFactory(env_id, **({} if frames_at is None else {"render_mode": "rgb_array"}))
     played = []
     for i in range(episodes):
@@ -50,7 +67,10 @@ def play_episodes(env_id: str, actor: MeanPolicyActor, *, episodes: int, seed: i
             # after the step that ended the episode the vector env shows the next one's start
             ended = td is not None and bool(td.get("done").any())
             if frames_at is not None and step in frames_at and not ended:
-                frames[step] = env._env.render()[0]
+                frame = env._env.render()
+                if frame is None or frame[0] is None:  # render_modes claims rgb_array, render() gives none
+                    raise NoFramesError(f"{env_id} does not render rgb_array frames")
+                frames[step] = frame[0]
             step += 1
 
         try:

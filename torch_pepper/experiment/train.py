@@ -252,7 +252,8 @@ def _env_task(make_env, env: EnvBase | None, eval_base: EnvBase, first: EnvBase,
     task = Task(name=name or label, env=episodes, action_dim=d, feature_dim=p, metrics=_metrics,
                 temperature=c.temperature, on_iteration=_EnvState(episodes), dtype=torch.float64,
                 weighting=c.weighting, space=c.space)
-    layout = dict(features=c.features, max_steps=T, env=label, num_features=None if time is None else time.num_features,
+    # the id a later process can build (a GymFactory's "module:ID" imports its module first)
+    layout = dict(features=c.features, max_steps=T, env=getattr(make_env, "env_id", label), num_features=None if time is None else time.num_features,
                   observation_keys=None if obs is None else list(obs.in_keys),
                   action_shape=tuple(action_spec.shape[len(eval_base.batch_size):]), action_dtype=action_spec.dtype,
                   bounds=episodes.bounds)

@@ -39,9 +39,13 @@ def run(cfg, out, *, progress: bool = True, resume: bool = False, logger=None, w
                     cluster=cluster)
     plot_curves(results, out / "curves.png", ylabel="return of the mean policy")
     algo = next(iter(results["algorithms"]))
+    from ..envs.playback import NoFramesError
+
     try:
         draw_frames(load_policy(out, algo), out / "frames.png", title=f"{env_id}: {algo}")
-    except Exception as exc:  # no OpenGL, an env without rgb_array: the figure is an extra
+    except NoFramesError as exc:  # an env without rgb_array: the figure is an extra
+        print(f"torch-pepper: no frames.png: {exc}", file=sys.stderr)
+    except Exception as exc:  # no OpenGL
         print(f"torch-pepper: no frames.png ({type(exc).__name__}: {' '.join(str(exc).split())[:200]})",
               file=sys.stderr)
     return results
