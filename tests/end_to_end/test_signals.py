@@ -62,7 +62,8 @@ def test_a_stopped_command_says_how_to_resume_and_resumes_exactly(tmp_path, unin
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == CODES[signum], err
-    assert err.strip().splitlines()[-1] == f"torch-pepper: interrupted; continue with: torch-pepper {task} --resume {cut}"
+    hint = f"torch-pepper: interrupted; continue with: torch-pepper {task} --resume {cut}"
+    assert err.strip().splitlines()[-1] == hint
     assert "leaked" not in err and "Traceback" not in err, err
     subprocess.run(CMD + [task, "--resume", str(cut), "--no-progress", "--logger", "none"], check=True, env=ENV,
                    capture_output=True)

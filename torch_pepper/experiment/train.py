@@ -253,7 +253,9 @@ def _env_task(make_env, env: EnvBase | None, eval_base: EnvBase, first: EnvBase,
                 temperature=c.temperature, on_iteration=_EnvState(episodes), dtype=torch.float64,
                 weighting=c.weighting, space=c.space)
     # the id a later process can build (a GymFactory's "module:ID" imports its module first)
-    layout = dict(features=c.features, max_steps=T, env=getattr(make_env, "env_id", label), num_features=None if time is None else time.num_features,
+    buildable = getattr(make_env, "env_id", label)
+    layout = dict(features=c.features, max_steps=T, env=buildable,
+                  num_features=None if time is None else time.num_features,
                   observation_keys=None if obs is None else list(obs.in_keys),
                   action_shape=tuple(action_spec.shape[len(eval_base.batch_size):]), action_dtype=action_spec.dtype,
                   bounds=episodes.bounds)
