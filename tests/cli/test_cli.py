@@ -51,7 +51,7 @@ def test_defaults_build_the_documented_run_config(name, tmp_path, monkeypatch):
     def fake_run(cfg, out, *, progress=True, resume=False, logger=None, **options):
         seen.update(cfg=cfg, options=options)
         (out / "results.json").parent.mkdir(parents=True, exist_ok=True)
-        (out / "results.json").write_text("{}")
+        (out / "results.json").write_text('{"algorithms": {}}')  # what the table needs of a run's
         return {}
 
     monkeypatch.setattr(import_module(TASKS[name].module), "run", fake_run)
