@@ -201,6 +201,8 @@ class EnvSetup:
         if isinstance(T, bool) or not isinstance(T, int) or T < 1:
             raise ValueError(f"max_steps must be a whole number >= 1, got {T!r}")
         self.T, self.name = T, env_name(first)
+        # the id a later process can build (a GymFactory's "module:ID" imports its module first)
+        self._buildable = getattr(make_env, "env_id", self.name)
         for e in (env, eval_base):
             if e is not None:
                 flat_batch(e)  # refuses more than one batch dim
@@ -227,7 +229,7 @@ class EnvSetup:
     def layout(self) -> dict:
         """What ``policies.pt`` records beside each mean policy to rebuild its features."""
         time, obs = find_transform(self.eval_env, TimeFeatures), self.episodes.observation["rollout"]
-        return dict(features=self.features, max_steps=self.T, env=self.name,
+        return dict(features=self.features, max_steps=self.T, env=self._buildable,
                     num_features=None if time is None else time.num_features,
                     observation_keys=None if obs is None else list(obs.in_keys), action_shape=self.action_shape,
                     action_dtype=self.eval_env.action_spec.dtype, bounds=self.episodes.bounds)
