@@ -15,7 +15,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torch_pepper.cli import UsageError, _check_algos, main
+from torch_pepper.cli import main
+from torch_pepper.cli.parser import UsageError, _check_algos
 from torch_pepper.names import ALGORITHMS, OPTIONAL, PAIRED, PEERS, installed, missing_extra
 from torch_pepper.search import make_search
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torch_pepper.cli import _check_algos
+from torch_pepper.cli.parser import _check_algos
 from torch_pepper.functional import pibb_update, pibb_weights
 from torch_pepper.names import ALGORITHMS, PEERS
 from torch_pepper.search import make_search
