@@ -105,7 +105,7 @@ def test_each_search_says_its_principal_direction(tmp_path):
 
     recorder = Fig410Recorder(trial=0, elites=5)
     cfg = RunConfig(algos=["pepper", "cmaes", "power-diagonal"], trials=3, iterations=3, rollouts=20, elites=5,
-                    latent_dim=1, init_variance=4.0, variance_floor=1e-28)
+                    latent_dim=1, init_variance=4.0, variance_floor=1e-28, temperature=0.01)
     algos = run_task(make_task(recorder), cfg, tmp_path, progress=False)["algorithms"]
     assert "angle_deg" in algos["pepper"]["final"] and "angle_deg" in algos["cmaes"]["final"]
     assert "angle_deg" not in algos["power-diagonal"]["final"]
