@@ -47,8 +47,12 @@ def uninterrupted(tmp_path_factory):
     return results
 
 
-@pytest.mark.parametrize("signum", STOPS, ids=lambda s: signal.Signals(s).name)
-@pytest.mark.parametrize("task", list(RUNS))
+# every signal on one task; on the gym run with worker processes SIGINT and SIGTERM (SIGHUP
+# takes SIGTERM's handler)
+CASES = [("bukin", s) for s in STOPS] + [("gym", signal.SIGINT), ("gym", signal.SIGTERM)]
+
+
+@pytest.mark.parametrize(("task", "signum"), CASES, ids=lambda c: c if isinstance(c, str) else signal.Signals(c).name)
 def test_a_stopped_command_says_how_to_resume_and_resumes_exactly(tmp_path, uninterrupted, task, signum):
     needs(task)
     args, algo, at = RUNS[task]
