@@ -20,6 +20,7 @@ from pathlib import Path
 from ..experiment.loggers import LOGGERS, check_logger
 from ..names import ALGORITHMS, PEERS, installed, missing_extra
 from .play import PLAY, add_play, play
+from .study import STUDY, add_study, study
 from ..tasks import COMMON_DEFAULTS, TASKS, TaskSpec, number_above, whole_number
 
 __all__ = ["main", "build_parser"]
@@ -142,10 +143,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="PePPER policy search (K. S. Luck 2014) with PoWER and CMA-ES "
                      "baselines on the thesis's experiments.")
     parser.add_argument("--version", action=_Version)
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join([*TASKS, PLAY]) + "}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join([*TASKS, PLAY, STUDY]) + "}")
     for spec in TASKS.values():
         _add_task(sub, spec)
     add_play(sub)
+    add_study(sub)
     return parser
 
 
@@ -269,6 +271,8 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         if args.command == PLAY:
             return play(args)
+        if args.command == STUDY:
+            return study(args)
         args, spec, config = _prepare(args)
         _check_device(config["device"])
     except SystemExit as exc:  # --help, --version

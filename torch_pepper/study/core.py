@@ -1,0 +1,318 @@
+"""A policy search as an Optuna study that robots drive by ask and tell: :class:`PolicyStudy`.
+
+One Optuna trial is one rollout (not one learner, as "trial" means in ``torch-pepper
+arm --trials``). Where the work is done: :meth:`PolicyStudy.tell` counts a rollout, and the
+tell that completes an iteration runs :meth:`PolicyStudy._update` -- the search rebuilt from
+its state in the storage, its ``H`` rollouts re-asked (they equal the ones handed out),
+told, and the new state and the next iteration's rollouts written back. Every ask, tell and
+update runs under the study's :class:`~.lock.StorageLock`, and first :meth:`_recover` puts
+right what a killed process left (see :mod:`.records`).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from .connect import connect, default_url, read_blob, write_blob
+from .lock import StorageLock
+from .records import (DEADLINE, FAIL_REASON, ITERATION, MEAN, PROGRESS, REWARDS, SLOT, SPEC, THETA, UPDATED_TO,
+                      Rollout, checked_rewards)
+from .spec import StudySpec
+
+__all__ = ["PolicyStudy", "RolloutError"]
+
+
+class RolloutError(ValueError):
+    """A rollout id that cannot be told (unknown, told already, handed out again)."""
+
+
+def _state_key(buffer: int) -> str:
+    return f"state{buffer}"
+
+
+class PolicyStudy:
+    """The study ``name`` in ``storage`` (a URL, see :func:`~.connect.connect`, or an Optuna
+    storage object). Build it with :meth:`create` or :meth:`open`.
+
+    Attributes:
+        name, spec (:class:`StudySpec`), storage, study_id.
+        updates: the iterations this object's process updated (a log, for tests and tools).
+    """
+
+    def __init__(self, name: str, storage, study_id: int, spec: StudySpec, *, lease: float = 30.0) -> None:
+        self.name, self.storage, self.study_id, self.spec, self.lease = name, storage, study_id, spec, lease
+        self.updates: list[int] = []
+        self._blob: tuple[tuple, Any] | None = None  # ((iteration, buffer), state) last read
+
+    # ------------------------------------------------------------- making, opening
+    @staticmethod
+    def _storage(name: str, storage, retry: float):
+        if storage is None or isinstance(storage, str):
+            return connect(storage or default_url(name), retry=retry)
+        return storage
+
+    @classmethod
+    def create(cls, name: str, spec: StudySpec, storage=None, *, lease: float = 30.0,
+               retry: float = 60.0) -> PolicyStudy:
+        """Make the study (its initial state and first rollouts), or open it if it exists
+        with the same ``spec``; a ValueError lists the settings that differ."""
+        from optuna.exceptions import DuplicatedStudyError
+        from optuna.study import StudyDirection
+
+        store = cls._storage(name, storage, retry)
+        with StorageLock(store, name, lease=lease):
+            try:
+                sid = store.create_new_study([StudyDirection.MAXIMIZE], name)
+            except DuplicatedStudyError:
+                sid = store.get_study_id_from_name(name)
+            attrs = store.get_study_user_attrs(sid)
+            if PROGRESS in attrs:  # made before: the same settings?
+                return cls._checked(name, store, sid, attrs, spec, lease)
+            store.set_study_user_attr(sid, SPEC, spec.to_dict())
+            study = cls(name, store, sid, spec, lease=lease)
+            search = spec.build_search()
+            state = search.state_dict()
+            write_blob(store, sid, _state_key(0), {"iteration": 0, "search": state, "thetas": search.ask()[0]})
+            store.set_study_user_attr(sid, PROGRESS, {"iteration": 0, "told": {}, "buffer": 0})
+            return study
+
+    @classmethod
+    def open(cls, name: str, storage=None, *, spec: StudySpec | None = None, action_dim: int | None = None,
+             steps: int | None = None, lease: float = 30.0, retry: float = 60.0) -> PolicyStudy:
+        """The existing study; with ``spec``, ``action_dim`` or ``steps`` given, a ValueError
+        unless they equal the study's."""
+        store = cls._storage(name, storage, retry)
+        try:
+            sid = store.get_study_id_from_name(name)
+        except KeyError:
+            raise ValueError(f"there is no study {name!r} in this storage; make it with "
+                             f"torch-pepper study create {name} --action-dim d --steps T") from None
+        attrs = store.get_study_user_attrs(sid)
+        if PROGRESS not in attrs:
+            raise ValueError(f"the Optuna study {name!r} is not a torch_pepper study (or its create was cut "
+                             "off): run torch-pepper study create with its settings")
+        study = cls._checked(name, store, sid, attrs, spec, lease)
+        for label, given, own in (("action dim d", action_dim, study.spec.action_dim),
+                                  ("steps T", steps, study.spec.steps)):
+            if given is not None and given != own:
+                raise ValueError(f"the study {name!r} has {label}={own}, not {given}: use its value, or another "
+                                 "study for this robot")
+        return study
+
+    @classmethod
+    def _checked(cls, name, store, sid, attrs, spec, lease) -> PolicyStudy:
+        own = StudySpec.from_dict(attrs[SPEC])
+        if spec is not None and spec != own:
+            raise ValueError(f"the study {name!r} was created with other settings ({'; '.join(own.differences(spec))}"
+                             " -- the study's first): open it without them, or create another study")
+        return cls(name, store, sid, own, lease=lease)
+
+    # ------------------------------------------------------------- reading
+    def _lock(self) -> StorageLock:
+        return StorageLock(self.storage, self.name, lease=self.lease)
+
+    def progress(self) -> dict:
+        """``{"iteration", "told": {slot: [trial id, return]}, "buffer"}`` (see :mod:`.records`)."""
+        return self.storage.get_study_user_attrs(self.study_id)[PROGRESS]
+
+    def _state(self, progress: dict) -> dict:
+        """``{"iteration", "search", "thetas" (H, d, p)}`` of the current iteration (cached)."""
+        key = (progress["iteration"], progress["buffer"])
+        if self._blob is None or self._blob[0] != key:
+            attrs = self.storage.get_study_system_attrs(self.study_id)
+            self._blob = (key, read_blob(attrs, _state_key(progress["buffer"])))
+        return self._blob[1]
+
+    def _running(self) -> list:
+        from optuna.trial import TrialState
+
+        return self.storage.get_all_trials(self.study_id, deepcopy=False, states=(TrialState.RUNNING,))
+
+    def _trial(self, number: Any):
+        if isinstance(number, bool) or not isinstance(number, int):
+            raise RolloutError(f"a rollout id is a whole number (the 'id' that ask gave), got {number!r}")
+        try:
+            tid = self.storage.get_trial_id_from_study_id_trial_number(self.study_id, number)
+        except KeyError:
+            raise RolloutError(f"the study {self.name!r} has no rollout {number}: tell the 'id' that ask gave") from None
+        return self.storage.get_trial(tid)
+
+    # ------------------------------------------------------------- ask
+    def ask(self, *, timeout: float = 3600.0, wait: float | None = None, poll: float = 0.05) -> Rollout:
+        """The next rollout to play: an untold slot of the current iteration that is not
+        pending elsewhere (a failed or timed-out rollout's slot is handed out again, with
+        its Theta).
+
+        Args:
+            timeout: seconds the robot has to tell it; after that it is handed out again.
+            wait: the most seconds to wait while all ``H`` rollouts are pending (None: until
+                one is free); then a :class:`TimeoutError`.
+            poll: the first pause between looks (growing to 1 s).
+        """
+        start = time.monotonic()
+        while True:
+            with self._lock():
+                progress = self._recover()
+                rollout = self._hand_out(progress, timeout)
+            if rollout is not None:
+                return rollout
+            if wait is not None and time.monotonic() - start > wait:
+                raise TimeoutError(f"all {self.spec.rollouts} rollouts of iteration {progress['iteration']} of "
+                                   f"{self.name!r} stayed pending for {wait:g} s: tell them, or ask again later")
+            time.sleep(poll)
+            poll = min(1.0, poll * 1.5)
+
+    def _hand_out(self, progress: dict, timeout: float) -> Rollout | None:
+        import datetime
+
+        from optuna.trial import FrozenTrial, TrialState
+
+        it = progress["iteration"]
+        busy = {t.user_attrs[SLOT] for t in self._running() if t.user_attrs.get(ITERATION) == it}
+        free = [h for h in range(self.spec.rollouts) if str(h) not in progress["told"] and h not in busy]
+        if not free:
+            return None
+        h = free[0]
+        theta = self._state(progress)["thetas"][h]  # (d, p)
+        deadline = time.time() + float(timeout)
+        actions = self.spec.actions(theta).tolist()  # (T, d)
+        attrs = {ITERATION: it, SLOT: h, THETA: theta.tolist(), DEADLINE: deadline}
+        template = FrozenTrial(number=-1, state=TrialState.RUNNING, value=None,
+                               datetime_start=datetime.datetime.now(), datetime_complete=None, params={},
+                               distributions={}, user_attrs=attrs, system_attrs={}, intermediate_values={},
+                               trial_id=-1)
+        tid = self.storage.create_new_trial(self.study_id, template_trial=template)
+        number = self.storage.get_trial_number_from_id(tid)
+        return Rollout(id=number, iteration=it, slot=h, theta=attrs[THETA], actions=actions, deadline=deadline)
+
+    # ------------------------------------------------------------- tell, fail
+    def tell(self, id: int, rewards=None, *, total=None) -> dict:
+        """Count rollout ``id``: its per-step ``rewards`` (``T`` numbers; the EM algorithms
+        credit each step) or its return ``total``. Runs the iteration's update if it was the
+        last of ``H``. Returns ``{"id", "iteration", "return", "updated"}``.
+
+        Raises:
+            ValueError: rewards of the wrong length, NaN or infinite (nothing is stored).
+            RolloutError: an unknown id, one told (or failed) before, or one handed out
+                again after its timeout.
+        """
+        values = checked_rewards(self.spec.steps, rewards, total)
+        with self._lock():
+            progress = self._recover()
+            trial = self._told_trial(id, progress)
+            self.storage.set_trial_user_attr(trial._trial_id, REWARDS, values)
+            return self._count(trial, values, progress)
+
+    def fail(self, id: int, reason: str, *, reward: float | None = None) -> dict:
+        """Rollout ``id`` failed (the robot fell, the episode broke off). Without ``reward``
+        it is an Optuna FAIL trial with ``reason``, and its slot (its Theta) is handed out
+        again; with ``reward`` it counts as told with that return (a fall penalty)."""
+        from optuna.trial import TrialState
+
+        values = None if reward is None else checked_rewards(self.spec.steps, None, reward)
+        with self._lock():
+            progress = self._recover()
+            trial = self._told_trial(id, progress)
+            self.storage.set_trial_user_attr(trial._trial_id, FAIL_REASON, str(reason))
+            if values is None:
+                self.storage.set_trial_state_values(trial._trial_id, TrialState.FAIL)
+                return {"id": id, "iteration": progress["iteration"], "return": None, "updated": False}
+            self.storage.set_trial_user_attr(trial._trial_id, REWARDS, values)
+            return self._count(trial, values, progress)
+
+    def _told_trial(self, id: int, progress: dict):
+        """The pending trial ``id`` of the current iteration, or a :class:`RolloutError`."""
+        from optuna.trial import TrialState
+
+        trial = self._trial(id)
+        attrs = trial.user_attrs
+        if trial.state != TrialState.RUNNING or REWARDS in attrs:
+            why = attrs.get(FAIL_REASON) or ("told" if REWARDS in attrs else trial.state.name.lower())
+            raise RolloutError(f"rollout {id} of {self.name!r} was closed before ({why}): nothing was changed; "
+                               "ask for a new rollout")
+        if attrs.get(ITERATION) != progress["iteration"]:
+            raise RolloutError(f"rollout {id} belongs to iteration {attrs.get(ITERATION)}, which is over: nothing "
+                               "was changed; ask for a new rollout")
+        return trial
+
+    def _count(self, trial, values: list[float], progress: dict) -> dict:
+        """Commit a told rollout into :data:`PROGRESS`, run the update if it completes the
+        iteration, and close its trial."""
+        from optuna.trial import TrialState
+
+        ret = float(sum(values))
+        slot, it = trial.user_attrs[SLOT], progress["iteration"]
+        told = dict(progress["told"], **{str(slot): [trial._trial_id, ret]})
+        progress = dict(progress, told=told)
+        self.storage.set_study_user_attr(self.study_id, PROGRESS, progress)
+        updated = len(told) == self.spec.rollouts
+        if updated:
+            self._update(progress, trial._trial_id)
+        self.storage.set_trial_state_values(trial._trial_id, TrialState.COMPLETE, [ret])
+        return {"id": trial.number, "iteration": it, "return": ret, "updated": updated}
+
+    # ------------------------------------------------------------- recovery, update
+    def _recover(self) -> dict:
+        """Put right what a killed process left, from the pending trials alone: a told
+        rollout not yet counted is counted, one counted but not closed is closed, an untold
+        one past its deadline fails (``"timeout"``) and its slot is free again, and an
+        iteration with all ``H`` told but not updated is updated. Returns :data:`PROGRESS`."""
+        from optuna.trial import TrialState
+
+        progress = self.progress()
+        it, told, now = progress["iteration"], dict(progress["told"]), time.time()
+        to_close, last = [], None
+        for t in self._running():
+            a = t.user_attrs
+            if ITERATION not in a:  # not a rollout of this study's
+                continue
+            slot = str(a[SLOT])
+            if REWARDS in a and a[ITERATION] == it and slot not in told:
+                told[slot] = [t._trial_id, float(sum(a[REWARDS]))]
+            if REWARDS in a and (a[ITERATION] < it or told[slot][0] == t._trial_id):
+                to_close.append(t)
+                last = t._trial_id if a[ITERATION] == it else last
+                continue
+            if REWARDS in a or a[ITERATION] != it or now > a[DEADLINE]:
+                why = "timeout" if REWARDS not in a and a[ITERATION] == it else "superseded"
+                self.storage.set_trial_user_attr(t._trial_id, FAIL_REASON, why)
+                self.storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+        if told != progress["told"]:
+            progress = dict(progress, told=told)
+            self.storage.set_study_user_attr(self.study_id, PROGRESS, progress)
+        if len(told) == self.spec.rollouts:
+            self._update(progress, last)
+            progress = self.progress()
+        for t in to_close:
+            self.storage.set_trial_state_values(t._trial_id, TrialState.COMPLETE, [float(sum(t.user_attrs[REWARDS]))])
+        return progress
+
+    def _update(self, progress: dict, trial_id: int) -> None:
+        """The iteration's update, from its ``H`` told rollouts in slot order; writes the new
+        state and the next rollouts into the other buffer, the mean into trial ``trial_id``
+        (still pending), then commits :data:`PROGRESS` (the next iteration)."""
+        import copy
+
+        import torch
+
+        it, state = progress["iteration"], self._state(progress)
+        search = self.spec.build_search()
+        search.load_state_dict(copy.deepcopy(state["search"]))
+        theta = search.ask()[0]  # (H, d, p): the search's pending rollouts, as handed out
+        if not torch.equal(theta, state["thetas"]):
+            raise RuntimeError(f"the {self.spec.algo} search re-asked other rollouts from its stored state than it "
+                               "handed out: its state_dict does not hold all its random state")
+        rows = [self.storage.get_trial(progress["told"][str(h)][0]).user_attrs[REWARDS]
+                for h in range(self.spec.rollouts)]
+        search.tell(self.spec.rollout_data(theta, torch.tensor(rows, dtype=torch.float64)))  # (H, T) rewards
+        after = copy.deepcopy(search.state_dict())
+        mean = search.mean[0].tolist()  # (d, p)
+        nxt = {"iteration": it + 1, "search": after, "thetas": search.ask()[0]}
+        buffer = 1 - progress["buffer"]
+        write_blob(self.storage, self.study_id, _state_key(buffer), nxt)
+        self.storage.set_trial_user_attr(trial_id, MEAN, mean)
+        self.storage.set_trial_user_attr(trial_id, UPDATED_TO, it + 1)
+        self.storage.set_study_user_attr(self.study_id, PROGRESS, {"iteration": it + 1, "told": {}, "buffer": buffer})
+        self.updates.append(it)
+        self._blob = ((it + 1, buffer), nxt)
