@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 import io
+import json
 import sys
 import time
 from pathlib import Path
@@ -148,29 +149,35 @@ def connect(url: str, *, retry: float = 60.0) -> RetryingStorage:
             time.sleep(0.5)
 
 
-def write_blob(storage, study_id: int, key: str, obj: Any) -> None:
-    """``obj`` (anything ``torch.save`` takes) as study system attributes ``key:0``, ``key:1``,
-    ... and ``key:n`` (the count, written last)."""
-    import torch
+def write_blob(storage, study_id: int, key: str, obj: Any, *, as_json: bool = False) -> None:
+    """``obj`` (anything ``torch.save`` takes; with ``as_json``, JSON values, read back
+    without torch) as study system attributes ``key:0``, ``key:1``, ... and ``key:n`` (the
+    count, written last)."""
+    if as_json:
+        text = json.dumps(obj)
+    else:
+        import torch
 
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    text = base64.b64encode(buf.getvalue()).decode("ascii")
+        buf = io.BytesIO()
+        torch.save(obj, buf)
+        text = base64.b64encode(buf.getvalue()).decode("ascii")
     chunks = [text[i:i + CHUNK] for i in range(0, len(text), CHUNK)] or [""]
     for i, chunk in enumerate(chunks):
         storage.set_study_system_attr(study_id, f"{key}:{i}", chunk)
     storage.set_study_system_attr(study_id, f"{key}:n", len(chunks))
 
 
-def read_blob(attrs: dict, key: str) -> Any:
+def read_blob(attrs: dict, key: str, *, as_json: bool = False) -> Any:
     """The object :func:`write_blob` wrote under ``key``, from the study's system ``attrs``.
 
-    The blob is a pickle (the searches' states hold Python objects): open only studies in a
-    storage you trust, as with any pickle."""
-    import torch
-
+    A torch blob is a pickle (the searches' states hold Python objects): open only studies
+    in a storage you trust, as with any pickle."""
     n = attrs[f"{key}:n"]
     text = "".join(attrs[f"{key}:{i}"] for i in range(n))
+    if as_json:
+        return json.loads(text)
+    import torch
+
     return torch.load(io.BytesIO(base64.b64decode(text)), weights_only=False)
 
 

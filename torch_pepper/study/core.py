@@ -31,6 +31,10 @@ def _state_key(buffer: int) -> str:
     return f"state{buffer}"
 
 
+def _rollouts_key(buffer: int) -> str:
+    return f"rollouts{buffer}"
+
+
 class PolicyStudy:
     """The study ``name`` in ``storage`` (a URL, see :func:`~.connect.connect`, or an Optuna
     storage object). Build it with :meth:`create` or :meth:`open`.
@@ -43,7 +47,9 @@ class PolicyStudy:
     def __init__(self, name: str, storage, study_id: int, spec: StudySpec, *, lease: float = 30.0) -> None:
         self.name, self.storage, self.study_id, self.spec, self.lease = name, storage, study_id, spec, lease
         self.updates: list[int] = []
-        self._blob: tuple[tuple, Any] | None = None  # ((iteration, buffer), state) last read
+        self._attrs: tuple[tuple, dict] | None = None  # ((iteration, buffer), study system attrs) last read
+        self._parsed: tuple[tuple, dict] | None = None  # ((iteration, buffer), its rollouts) last read
+        self._open: dict = {}  # the pending rollouts :meth:`_recover` found, by number
 
     # ------------------------------------------------------------- making, opening
     @staticmethod
@@ -72,8 +78,7 @@ class PolicyStudy:
             store.set_study_user_attr(sid, SPEC, spec.to_dict())
             study = cls(name, store, sid, spec, lease=lease)
             search = spec.build_search()
-            state = search.state_dict()
-            write_blob(store, sid, _state_key(0), {"iteration": 0, "search": state, "thetas": search.ask()[0]})
+            study._write_iteration(0, 0, search.state_dict(), search.ask()[0])
             store.set_study_user_attr(sid, PROGRESS, {"iteration": 0, "told": {}, "buffer": 0})
             return study
 
@@ -116,13 +121,33 @@ class PolicyStudy:
         """``{"iteration", "told": {slot: [trial id, return]}, "buffer"}`` (see :mod:`.records`)."""
         return self.storage.get_study_user_attrs(self.study_id)[PROGRESS]
 
-    def _state(self, progress: dict) -> dict:
-        """``{"iteration", "search", "thetas" (H, d, p)}`` of the current iteration (cached)."""
+    def _system_attrs(self, progress: dict) -> dict:
         key = (progress["iteration"], progress["buffer"])
-        if self._blob is None or self._blob[0] != key:
-            attrs = self.storage.get_study_system_attrs(self.study_id)
-            self._blob = (key, read_blob(attrs, _state_key(progress["buffer"])))
-        return self._blob[1]
+        if self._attrs is None or self._attrs[0] != key:
+            self._attrs = (key, self.storage.get_study_system_attrs(self.study_id))
+        return self._attrs[1]
+
+    def _state(self, progress: dict) -> dict:
+        """``{"iteration", "search", "thetas" (H, d, p)}`` of the current iteration."""
+        return read_blob(self._system_attrs(progress), _state_key(progress["buffer"]))
+
+    def _rollouts(self, progress: dict) -> dict:
+        """``{"iteration", "thetas" (H x d x p lists), "actions" (H x T x d lists)}`` of the
+        current iteration (plain JSON: an ask needs no torch; kept for the iteration)."""
+        key = (progress["iteration"], progress["buffer"])
+        if self._parsed is None or self._parsed[0] != key:
+            self._parsed = (key, read_blob(self._system_attrs(progress), _rollouts_key(progress["buffer"]),
+                                           as_json=True))
+        return self._parsed[1]
+
+    def _write_iteration(self, iteration: int, buffer: int, state: dict, thetas) -> None:
+        """The search's ``state`` (before it asked) and its rollouts ``thetas`` ``(H, d, p)``
+        of ``iteration`` into ``buffer``: the torch blob for the update, JSON for the asks."""
+        write_blob(self.storage, self.study_id, _state_key(buffer),
+                   {"iteration": iteration, "search": state, "thetas": thetas})
+        write_blob(self.storage, self.study_id, _rollouts_key(buffer),
+                   {"iteration": iteration, "thetas": thetas.tolist(), "actions": self.spec.actions(thetas).tolist()},
+                   as_json=True)
 
     def _running(self) -> list:
         from optuna.trial import TrialState
@@ -148,7 +173,7 @@ class PolicyStudy:
             timeout: seconds the robot has to tell it; after that it is handed out again.
             wait: the most seconds to wait while all ``H`` rollouts are pending (None: until
                 one is free); then a :class:`TimeoutError`.
-            poll: the first pause between looks (growing to 1 s).
+            poll: the first pause between looks (growing to 0.25 s).
         """
         start = time.monotonic()
         while True:
@@ -161,7 +186,7 @@ class PolicyStudy:
                 raise TimeoutError(f"all {self.spec.rollouts} rollouts of iteration {progress['iteration']} of "
                                    f"{self.name!r} stayed pending for {wait:g} s: tell them, or ask again later")
             time.sleep(poll)
-            poll = min(1.0, poll * 1.5)
+            poll = min(0.25, poll * 1.5)
 
     def _hand_out(self, progress: dict, timeout: float) -> Rollout | None:
         import datetime
@@ -169,22 +194,26 @@ class PolicyStudy:
         from optuna.trial import FrozenTrial, TrialState
 
         it = progress["iteration"]
-        busy = {t.user_attrs[SLOT] for t in self._running() if t.user_attrs.get(ITERATION) == it}
+        now = time.time()
+        busy = {t.user_attrs[SLOT] for t in self._open.values() if now <= t.user_attrs[DEADLINE]}
         free = [h for h in range(self.spec.rollouts) if str(h) not in progress["told"] and h not in busy]
         if not free:
             return None
         h = free[0]
-        theta = self._state(progress)["thetas"][h]  # (d, p)
+        for t in [t for t in self._open.values() if t.user_attrs[SLOT] == h]:  # past their deadline
+            self._close_failed(t, "timeout")
+            del self._open[t.number]
+        rollouts = self._rollouts(progress)
         deadline = time.time() + float(timeout)
-        actions = self.spec.actions(theta).tolist()  # (T, d)
-        attrs = {ITERATION: it, SLOT: h, THETA: theta.tolist(), DEADLINE: deadline}
+        attrs = {ITERATION: it, SLOT: h, THETA: rollouts["thetas"][h], DEADLINE: deadline}  # theta (d, p)
         template = FrozenTrial(number=-1, state=TrialState.RUNNING, value=None,
                                datetime_start=datetime.datetime.now(), datetime_complete=None, params={},
                                distributions={}, user_attrs=attrs, system_attrs={}, intermediate_values={},
                                trial_id=-1)
         tid = self.storage.create_new_trial(self.study_id, template_trial=template)
         number = self.storage.get_trial_number_from_id(tid)
-        return Rollout(id=number, iteration=it, slot=h, theta=attrs[THETA], actions=actions, deadline=deadline)
+        return Rollout(id=number, iteration=it, slot=h, theta=attrs[THETA], actions=rollouts["actions"][h],
+                       deadline=deadline)
 
     # ------------------------------------------------------------- tell, fail
     def tell(self, id: int, rewards=None, *, total=None) -> dict:
@@ -198,6 +227,9 @@ class PolicyStudy:
                 again after its timeout.
         """
         values = checked_rewards(self.spec.steps, rewards, total)
+        if len(self.progress()["told"]) >= self.spec.rollouts - 1:  # may complete the iteration: the update's
+            from .. import search  # noqa: F401  modules now, not while holding the lock (the first import takes s)
+
         with self._lock():
             progress = self._recover()
             trial = self._told_trial(id, progress)
@@ -225,7 +257,13 @@ class PolicyStudy:
         """The pending trial ``id`` of the current iteration, or a :class:`RolloutError`."""
         from optuna.trial import TrialState
 
-        trial = self._trial(id)
+        if not isinstance(id, bool) and isinstance(id, int) and id in self._open:
+            trial = self._open[id]
+            if str(trial.user_attrs[SLOT]) in progress["told"]:  # a stray copy (a retried ask whose answer was lost)
+                raise RolloutError(f"rollout {id} is a copy of slot {trial.user_attrs[SLOT]}, which was told already: "
+                                   "nothing was changed; ask for a new rollout")
+            return trial
+        trial = self._trial(id)  # not pending in this iteration: why?
         attrs = trial.user_attrs
         if trial.state != TrialState.RUNNING or REWARDS in attrs:
             why = attrs.get(FAIL_REASON) or ("told" if REWARDS in attrs else trial.state.name.lower())
@@ -255,17 +293,23 @@ class PolicyStudy:
     # ------------------------------------------------------------- recovery, update
     def _recover(self) -> dict:
         """Put right what a killed process left, from the pending trials alone: a told
-        rollout not yet counted is counted, one counted but not closed is closed, an untold
-        one past its deadline fails (``"timeout"``) and its slot is free again, and an
-        iteration with all ``H`` told but not updated is updated. Returns :data:`PROGRESS`."""
+        rollout not yet counted is counted, one counted but not closed is closed, a stray
+        copy fails (``"superseded"``), and an iteration with all ``H`` told but not updated
+        is updated. Keeps the pending rollouts in ``_open`` (one past its deadline can still
+        be told until :meth:`_hand_out` hands its slot out again and fails it, ``"timeout"``).
+        Returns :data:`PROGRESS`."""
         from optuna.trial import TrialState
 
         progress = self.progress()
-        it, told, now = progress["iteration"], dict(progress["told"]), time.time()
+        it, told = progress["iteration"], dict(progress["told"])
         to_close, last = [], None
+        self._open = {}  # number -> trial: the rollouts pending now (untold, in time, this iteration)
         for t in self._running():
             a = t.user_attrs
             if ITERATION not in a:  # not a rollout of this study's
+                continue
+            if REWARDS not in a and a[ITERATION] == it:  # pending (past its deadline: until handed out again)
+                self._open[t.number] = t
                 continue
             slot = str(a[SLOT])
             if REWARDS in a and a[ITERATION] == it and slot not in told:
@@ -274,10 +318,7 @@ class PolicyStudy:
                 to_close.append(t)
                 last = t._trial_id if a[ITERATION] == it else last
                 continue
-            if REWARDS in a or a[ITERATION] != it or now > a[DEADLINE]:
-                why = "timeout" if REWARDS not in a and a[ITERATION] == it else "superseded"
-                self.storage.set_trial_user_attr(t._trial_id, FAIL_REASON, why)
-                self.storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+            self._close_failed(t, "superseded")  # a copy of a slot told by another, or of an updated iteration
         if told != progress["told"]:
             progress = dict(progress, told=told)
             self.storage.set_study_user_attr(self.study_id, PROGRESS, progress)
@@ -287,6 +328,12 @@ class PolicyStudy:
         for t in to_close:
             self.storage.set_trial_state_values(t._trial_id, TrialState.COMPLETE, [float(sum(t.user_attrs[REWARDS]))])
         return progress
+
+    def _close_failed(self, trial, reason: str) -> None:
+        from optuna.trial import TrialState
+
+        self.storage.set_trial_user_attr(trial._trial_id, FAIL_REASON, reason)
+        self.storage.set_trial_state_values(trial._trial_id, TrialState.FAIL)
 
     def _update(self, progress: dict, trial_id: int) -> None:
         """The iteration's update, from its ``H`` told rollouts in slot order; writes the new
@@ -308,11 +355,9 @@ class PolicyStudy:
         search.tell(self.spec.rollout_data(theta, torch.tensor(rows, dtype=torch.float64)))  # (H, T) rewards
         after = copy.deepcopy(search.state_dict())
         mean = search.mean[0].tolist()  # (d, p)
-        nxt = {"iteration": it + 1, "search": after, "thetas": search.ask()[0]}
         buffer = 1 - progress["buffer"]
-        write_blob(self.storage, self.study_id, _state_key(buffer), nxt)
+        self._write_iteration(it + 1, buffer, after, search.ask()[0])
         self.storage.set_trial_user_attr(trial_id, MEAN, mean)
         self.storage.set_trial_user_attr(trial_id, UPDATED_TO, it + 1)
         self.storage.set_study_user_attr(self.study_id, PROGRESS, {"iteration": it + 1, "told": {}, "buffer": buffer})
         self.updates.append(it)
-        self._blob = ((it + 1, buffer), nxt)

@@ -70,11 +70,24 @@ class StorageLock:
                 self.storage.set_study_user_attr(sid, "holder", {"host": HOST, "pid": os.getpid(),
                                                                  "token": self._token})
                 return
+            self._wait_while_held(pause)
             if self.wait is not None and time.monotonic() - start > self.wait:
                 raise LockTimeout(f"the study lock {self.name!r} stayed held for {self.wait:g} s; another process "
                                   "is updating the study, or one was cut off from the storage: try again")
-            time.sleep(pause)
             pause = min(0.05, pause * 1.5)
+
+    def _wait_while_held(self, pause: float) -> None:
+        """Sleep ``pause``, then look (reads only, which never hold up the holder's writes)
+        until the lock is free, for at most a second."""
+        end, pause = time.monotonic() + 1.0, max(pause, 0.005)
+        time.sleep(pause)
+        while time.monotonic() < end:
+            try:
+                self.storage.get_study_id_from_name(self.name)
+            except KeyError:
+                return
+            time.sleep(pause)
+            pause = min(0.05, pause * 1.3)
 
     def _break_if_abandoned(self) -> None:
         """Delete the lock if its holder is gone (see the module's docstring)."""
@@ -84,8 +97,8 @@ class StorageLock:
         except KeyError:  # released meanwhile
             return
         token = None if holder is None else holder.get("token")
-        if holder is not None and holder.get("host") == HOST and not _pid_alive(int(holder.get("pid", 0))):
-            abandoned = True
+        if holder is not None and holder.get("host") == HOST:  # a process here: abandoned only if gone
+            abandoned = not _pid_alive(int(holder.get("pid", 0)))
         else:
             if self._seen is None or self._seen[:2] != (sid, token):
                 self._seen = (sid, token, time.monotonic())
