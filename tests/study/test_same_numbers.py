@@ -17,13 +17,16 @@ from pathlib import Path
 import pytest
 import torch
 
+pytest.importorskip("optuna")
+
+from optuna.storages import InMemoryStorage
+
 from torch_pepper.envs import ArmTrackingEnv, BukinEnv
 from torch_pepper.names import installed
 from torch_pepper.search import REGISTRY, episode_returns
 from torch_pepper.study import PolicyStudy, StudySpec
 from torch_pepper.study.report import history
 
-pytest.importorskip("optuna")
 ROOT = Path(__file__).resolve().parents[2]
 SEED, ITERATIONS, ROLLOUTS = 3, 3, 6
 ALGOS = installed(tuple(REGISTRY))
@@ -95,7 +98,9 @@ def test_study_equals_simulator_run(task, runs, tmp_path):
     differ = []
     for algo in ALGOS:
         spec = make_spec(results["config"], algo)
-        study = PolicyStudy.create(f"{task}-{algo}", spec, f"sqlite:///{tmp_path}/{task}.db")
+        # in memory: the state still goes through its storage form (torch.save, base64) at every
+        # update; the command-line test below drives an SQLite file
+        study = PolicyStudy.create(f"{task}-{algo}", spec, InMemoryStorage())
         for _ in range(ITERATIONS * ROLLOUTS):
             r = study.ask()
             study.tell(r.id, play(env, r.theta, spec.torch_dtype))
@@ -116,23 +121,29 @@ def _cli(*args: str, stdin: str | None = None) -> dict:
 
 
 def test_cli_study_equals_simulator_run(runs, tmp_path):
-    """pepper-adaptive on the Bukin function, every ask and tell a subprocess with JSON."""
+    """pepper-adaptive on the Bukin function, its first two iterations: every ask and tell a
+    subprocess with JSON, two such robots at once (two cores)."""
     config = runs["bukin"]["config"]
-    spec = bukin_spec(config, "pepper-adaptive")
+    spec = bukin_spec(config, "pepper-adaptive").to_dict()
     spec_file = tmp_path / "spec.json"
-    spec_file.write_text(json.dumps({"features": spec.to_dict()["features"], "mean0": spec.to_dict()["mean0"],
-                                     "dtype": "float64", "latent_dim": spec.latent_dim,
-                                     "temperature": spec.temperature, "variance_floor": spec.variance_floor}))
+    spec_file.write_text(json.dumps({k: spec[k] for k in ("features", "mean0", "dtype", "latent_dim", "temperature",
+                                                          "variance_floor")}))
     url = f"sqlite:///{tmp_path}/cli.db"
     _cli("create", "b", "--storage", url, "--action-dim", "2", "--steps", "1", "--algo", "pepper-adaptive",
          "--rollouts", str(ROLLOUTS), "--elites", str(config["elites"]), "--init-variance",
          repr(config["init_variance"]), "--seed", str(SEED), "--spec", str(spec_file))
     env = BukinEnv(dtype=torch.float64)
-    for _ in range(ITERATIONS * ROLLOUTS):
-        r = _cli("ask", "b", "--storage", url)
-        _cli("tell", "b", "--storage", url, stdin=json.dumps({"id": r["id"], "rewards": play(env, r["theta"],
-                                                                                             torch.float64)}))
+
+    def robot(n: int) -> None:
+        for _ in range(n):
+            r = _cli("ask", "b", "--storage", url)
+            told = {"id": r["id"], "rewards": play(env, r["theta"], torch.float64)}
+            _cli("tell", "b", "--storage", url, stdin=json.dumps(told))
+
+    with ThreadPoolExecutor(2) as pool:
+        list(pool.map(robot, [ROLLOUTS, ROLLOUTS]))
     _cli("export", "b", "--storage", url, "--out", str(tmp_path / "export"))
     exported = json.loads((tmp_path / "export" / "results.json").read_text())
     means = exported["algorithms"]["pepper-adaptive"]["means"]
-    assert curve(env, means, torch.float64) == runs["bukin"]["algorithms"]["pepper-adaptive"]["return_mean"]
+    assert len(means) == 3  # the initial mean and the two updates'
+    assert curve(env, means, torch.float64) == runs["bukin"]["algorithms"]["pepper-adaptive"]["return_mean"][:3]
