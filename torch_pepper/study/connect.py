@@ -9,6 +9,7 @@ import io
 import json
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -133,7 +134,9 @@ def connect(url: str, *, retry: float = 60.0) -> RetryingStorage:
                 host, _, port = url[len("grpc://"):].rpartition(":")
                 if not port.isdigit():
                     raise StorageUnreachable(f"the storage URL {url} needs a port: grpc://HOST:PORT")
-                storage = optuna.storages.GrpcStorageProxy(host=host or "localhost", port=int(port))
+                with warnings.catch_warnings():  # experimental since Optuna 4.2: the reason to need >= 4.2
+                    warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                    storage = optuna.storages.GrpcStorageProxy(host=host or "localhost", port=int(port))
                 storage.get_all_studies()  # reach it now, not at the first use
             elif url.startswith("sqlite:///"):
                 storage = _sqlite(url)
