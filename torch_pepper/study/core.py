@@ -11,6 +11,7 @@ right what a killed process left (see :mod:`.records`).
 
 from __future__ import annotations
 
+import sys
 import time
 from typing import Any
 
@@ -227,8 +228,8 @@ class PolicyStudy:
                 again after its timeout.
         """
         values = checked_rewards(self.spec.steps, rewards, total)
-        if len(self.progress()["told"]) >= self.spec.rollouts - 1:  # may complete the iteration: the update's
-            from .. import search  # noqa: F401  modules now, not while holding the lock (the first import takes s)
+        if "torch_pepper.search" not in sys.modules and len(self.progress()["told"]) >= self.spec.rollouts - 1:
+            from .. import search  # noqa: F401  (the update's modules now, not while holding the lock: seconds)
 
         with self._lock():
             progress = self._recover()
