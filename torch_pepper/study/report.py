@@ -123,6 +123,7 @@ def plot(study, path: Path) -> Path:
     """The learning curve as a PNG at ``path``: every told return (dots) and each
     iteration's mean with its standard deviation (line and band), written atomically."""
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -138,6 +139,7 @@ def plot(study, path: Path) -> Path:
     mu = [m for m, _ in stats]
     ax.plot(x, mu, color="C0", marker="o", ms=3, label="mean of the iteration's rollouts")
     ax.fill_between(x, [m - s for m, s in stats], [m + s for m, s in stats], color="C0", alpha=0.2, lw=0)
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     ax.set_xlabel("iteration (update)")
     ax.set_ylabel("return")
     ax.set_title(f"study {study.name}: {study.spec.algo}, H = {study.spec.rollouts}")
