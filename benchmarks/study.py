@@ -1,5 +1,5 @@
 """What a study costs per rollout on an SQLite file: ask + tell + the update (amortised over
-its ``H`` rollouts), against the same search run in memory (``search.ask()`` /
+its ``H`` rollouts; a robot's loop, ``tell(..., ask_next=True)``: one call a rollout), against the same search run in memory (``search.ask()`` /
 ``search.tell(td)`` with the same rewards) in the same process.
 
 Two sizes: NAO's 52 parameters (d = 26, p = 2, T = 5, H = 20) and the arm's 494 (d = 26,
@@ -53,10 +53,13 @@ def in_study(spec: StudySpec, rollouts: int, folder: Path, name: str) -> list[fl
     """Seconds of every rollout (ask, rewards, tell) of a study on an SQLite file."""
     study = PolicyStudy.create(name, spec, f"sqlite:///{folder}/{name}.db")
     times = []
+    r = study.ask().to_json()
     for _ in tqdm(range(rollouts), desc=name, leave=False):
         t0 = time.perf_counter()
-        r = study.ask()
-        study.tell(r.id, rewards(torch.tensor(r.actions)).tolist())
+        if r is None:
+            r = study.ask().to_json()
+        told = study.tell(r["id"], rewards(torch.tensor(r["actions"])).tolist(), ask_next=True)
+        r = told["next"]
         times.append(time.perf_counter() - t0)
     return times
 

@@ -83,7 +83,7 @@ def main() -> None:
     if any(codes):
         sys.exit(f"a robot exited with {codes}")
     status = subprocess.run([sys.executable, "-m", "torch_pepper", "study", "status", "nao", "--storage", storage],
-                            capture_output=True, text=True, cwd=ROOT).stdout.strip()
+                            capture_output=True, text=True, cwd=ROOT, check=False).stdout.strip()
     study_cli("plot", "nao", "--storage", storage, "--out", str(out / "curve.png"))
     study_cli("export", "nao", "--storage", storage, "--out", str(out))
     print(f"{status}\n{args.robots} robots, {time.monotonic() - start:.0f} s; study {storage}, learning curve "

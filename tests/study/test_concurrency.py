@@ -23,14 +23,14 @@ import pytest
 import torch
 
 pytest.importorskip("optuna")
-from optuna.storages import InMemoryStorage  # noqa: E402
-from optuna.trial import TrialState  # noqa: E402
+from optuna.storages import InMemoryStorage
+from optuna.trial import TrialState
 
-from torch_pepper.study import PolicyStudy, StudySpec  # noqa: E402
-from torch_pepper.study.records import ITERATION, REWARDS, SLOT, UPDATED_TO  # noqa: E402
-from torch_pepper.study.report import history  # noqa: E402
+from torch_pepper.study import PolicyStudy, StudySpec
+from torch_pepper.study.records import ITERATION, REWARDS, SLOT, UPDATED_TO
+from torch_pepper.study.report import history
 
-from ._robot import rewards, robot  # noqa: E402
+from ._robot import rewards, robot
 
 ROOT = Path(__file__).resolve().parents[2]
 SPEC = StudySpec(action_dim=3, steps=4, bases=2, rollouts=8, seed=5, init_variance=0.05)

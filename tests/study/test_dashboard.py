@@ -20,7 +20,7 @@ CHROMIUM = "/usr/bin/chromium"
 if not Path(CHROMIUM).exists():
     pytest.skip(f"{CHROMIUM} is not installed (apt-get install -y chromium; .ci/run does)", allow_module_level=True)
 
-from torch_pepper.study import PolicyStudy, StudySpec  # noqa: E402
+from torch_pepper.study import PolicyStudy, StudySpec
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -12,12 +12,12 @@ from pathlib import Path
 import pytest
 
 pytest.importorskip("optuna")
-from optuna.storages import InMemoryStorage  # noqa: E402
-from optuna.trial import TrialState  # noqa: E402
+from optuna.storages import InMemoryStorage
+from optuna.trial import TrialState
 
-from torch_pepper.study import PolicyStudy, RolloutError, StorageUnreachable, StudySpec  # noqa: E402
-from torch_pepper.study.records import FAIL_REASON  # noqa: E402
-from torch_pepper.study.report import export, history, plot, status  # noqa: E402
+from torch_pepper.study import PolicyStudy, RolloutError, StorageUnreachable, StudySpec
+from torch_pepper.study.records import FAIL_REASON
+from torch_pepper.study.report import export, history, plot, status
 
 ROOT = Path(__file__).resolve().parents[2]
 SPEC = StudySpec(action_dim=2, steps=3, bases=2, rollouts=4, seed=1, low=-0.5, high=0.5, init_variance=0.5)
@@ -36,7 +36,7 @@ def test_ask_gives_theta_and_clipped_trajectory(study):
     import torch
 
     r = study.ask()
-    assert (r.id, r.iteration, r.slot) == (0, 0, 0)
+    assert (r.iteration, r.slot) == (0, 0)
     theta = torch.tensor(r.theta)  # (d, p)
     assert theta.shape == (2, 2) and len(r.actions) == 3 and len(r.actions[0]) == 2
     phi = SPEC.phi()  # (T, p)
@@ -75,6 +75,18 @@ def test_timeout_hands_out_again_and_a_late_tell_counts_until_then(study):
     assert again.slot == first[1].slot and again.theta == first[1].theta
     with pytest.raises(RolloutError, match="timeout"):
         study.tell(first[1].id, _rewards(first[1]))  # handed out again meanwhile
+
+
+def test_tell_and_ask_next_in_one_call(study):
+    r = study.ask()
+    out = study.tell(r.id, _rewards(r), ask_next=True)
+    assert out["next"]["slot"] == 1 and out["next"]["iteration"] == 0
+    rest = [study.ask(), study.ask()]
+    out = study.tell(out["next"]["id"], _rewards(r), ask_next=True)
+    assert out["next"] is None  # the other two are pending
+    for x in rest:
+        out = study.tell(x.id, _rewards(x), ask_next=True)
+    assert out["updated"] and out["next"]["iteration"] == 1 and out["next"]["slot"] == 0
 
 
 def test_update_once_all_told_and_the_next_iteration(study):
@@ -147,7 +159,7 @@ def test_unreachable_storage_says_so(tmp_path):
 
 def _cli(*args, stdin=None):
     return subprocess.run([sys.executable, "-m", "torch_pepper", "study", *args], cwd=ROOT, input=stdin,
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=120, check=False)
 
 
 def test_command_line_errors_are_one_line_with_exit_2(tmp_path):

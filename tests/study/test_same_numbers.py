@@ -8,7 +8,6 @@ simulator exactly as the run evaluates its mean policy."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -115,7 +114,7 @@ def test_study_equals_simulator_run(task, runs, tmp_path):
 
 def _cli(*args: str, stdin: str | None = None) -> dict:
     proc = subprocess.run([sys.executable, "-m", "torch_pepper", "study", *args], cwd=ROOT, input=stdin,
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout) if proc.stdout.strip() else {}
 

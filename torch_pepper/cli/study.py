@@ -79,6 +79,9 @@ def add_study(sub) -> None:
     p = cmds.add_parser("tell", help='count a rollout: {"id", "rewards": [T]} or {"id", "return": R} on stdin')
     _common(p)
     p.add_argument("--in", dest="input", type=Path, metavar="FILE", help="read the JSON from FILE, not stdin")
+    p.add_argument("--ask", action="store_true", help="also hand out the next rollout, as \"next\" (null while all "
+                   "are pending): one call a rollout")
+    p.add_argument("--timeout", type=float, default=3600.0, metavar="S", help="with --ask: as ask's --timeout")
     p = cmds.add_parser("fail", help="a rollout failed: handed out again, or counted with --reward R")
     _common(p)
     p.add_argument("--id", type=int, metavar="ID", help="the rollout (else JSON {\"id\", \"reason\"} on stdin)")
@@ -162,7 +165,8 @@ def _run(args) -> int:
         _emit(rollout.to_json(), args.out)
     elif cmd == "tell":
         obj = _read_json(args.input)
-        _emit(study.tell(obj["id"], obj.get("rewards"), total=obj.get("return")))
+        _emit(study.tell(obj["id"], obj.get("rewards"), total=obj.get("return"), ask_next=args.ask,
+                         timeout=args.timeout))
     elif cmd == "fail":
         obj = {"id": args.id, "reason": args.reason, "reward": args.reward} if args.id is not None else \
             _read_json(None)

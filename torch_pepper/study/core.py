@@ -15,10 +15,21 @@ import sys
 import time
 from typing import Any
 
+from .bookkeeping import Bookkeeping
 from .connect import connect, default_url, read_blob, write_blob
 from .lock import StorageLock
-from .records import (DEADLINE, FAIL_REASON, ITERATION, MEAN, PROGRESS, REWARDS, SLOT, SPEC, THETA, UPDATED_TO,
-                      Rollout, checked_rewards)
+from .records import (
+    DEADLINE,
+    FAIL_REASON,
+    ITERATION,
+    PROGRESS,
+    REWARDS,
+    SLOT,
+    SPEC,
+    THETA,
+    Rollout,
+    checked_rewards,
+)
 from .spec import StudySpec
 
 __all__ = ["PolicyStudy", "RolloutError"]
@@ -36,7 +47,7 @@ def _rollouts_key(buffer: int) -> str:
     return f"rollouts{buffer}"
 
 
-class PolicyStudy:
+class PolicyStudy(Bookkeeping):
     """The study ``name`` in ``storage`` (a URL, see :func:`~.connect.connect`, or an Optuna
     storage object). Build it with :meth:`create` or :meth:`open`.
 
@@ -50,7 +61,7 @@ class PolicyStudy:
         self.updates: list[int] = []
         self._attrs: tuple[tuple, dict] | None = None  # ((iteration, buffer), study system attrs) last read
         self._parsed: tuple[tuple, dict] | None = None  # ((iteration, buffer), its rollouts) last read
-        self._open: dict = {}  # the pending rollouts :meth:`_recover` found, by number
+        self._open: dict = {}  # the pending rollouts :meth:`_recover` found, by trial id
 
     # ------------------------------------------------------------- making, opening
     @staticmethod
@@ -155,14 +166,17 @@ class PolicyStudy:
 
         return self.storage.get_all_trials(self.study_id, deepcopy=False, states=(TrialState.RUNNING,))
 
-    def _trial(self, number: Any):
-        if isinstance(number, bool) or not isinstance(number, int):
-            raise RolloutError(f"a rollout id is a whole number (the 'id' that ask gave), got {number!r}")
+    def _trial(self, id: Any):
+        """The trial of rollout ``id`` (its Optuna trial id), or a :class:`RolloutError`."""
+        if isinstance(id, bool) or not isinstance(id, int):
+            raise RolloutError(f"a rollout id is a whole number (the 'id' that ask gave), got {id!r}")
         try:
-            tid = self.storage.get_trial_id_from_study_id_trial_number(self.study_id, number)
+            trial = self.storage.get_trial(id)
+            if self.storage.get_trial_id_from_study_id_trial_number(self.study_id, trial.number) != id:
+                raise KeyError(id)  # another study's
+            return trial
         except KeyError:
-            raise RolloutError(f"the study {self.name!r} has no rollout {number}: tell the 'id' that ask gave") from None
-        return self.storage.get_trial(tid)
+            raise RolloutError(f"the study {self.name!r} has no rollout {id}: tell the 'id' that ask gave") from None
 
     # ------------------------------------------------------------- ask
     def ask(self, *, timeout: float = 3600.0, wait: float | None = None, poll: float = 0.05) -> Rollout:
@@ -196,14 +210,15 @@ class PolicyStudy:
 
         it = progress["iteration"]
         now = time.time()
-        busy = {t.user_attrs[SLOT] for t in self._open.values() if now <= t.user_attrs[DEADLINE]}
+        pending = [t for t in self._open.values() if t.user_attrs[ITERATION] == it]
+        busy = {t.user_attrs[SLOT] for t in pending if now <= t.user_attrs[DEADLINE]}
         free = [h for h in range(self.spec.rollouts) if str(h) not in progress["told"] and h not in busy]
         if not free:
             return None
         h = free[0]
-        for t in [t for t in self._open.values() if t.user_attrs[SLOT] == h]:  # past their deadline
+        for t in [t for t in pending if t.user_attrs[SLOT] == h]:  # past their deadline
             self._close_failed(t, "timeout")
-            del self._open[t.number]
+            del self._open[t._trial_id]
         rollouts = self._rollouts(progress)
         deadline = time.time() + float(timeout)
         attrs = {ITERATION: it, SLOT: h, THETA: rollouts["thetas"][h], DEADLINE: deadline}  # theta (d, p)
@@ -212,15 +227,17 @@ class PolicyStudy:
                                distributions={}, user_attrs=attrs, system_attrs={}, intermediate_values={},
                                trial_id=-1)
         tid = self.storage.create_new_trial(self.study_id, template_trial=template)
-        number = self.storage.get_trial_number_from_id(tid)
-        return Rollout(id=number, iteration=it, slot=h, theta=attrs[THETA], actions=rollouts["actions"][h],
+        return Rollout(id=tid, iteration=it, slot=h, theta=attrs[THETA], actions=rollouts["actions"][h],
                        deadline=deadline)
 
     # ------------------------------------------------------------- tell, fail
-    def tell(self, id: int, rewards=None, *, total=None) -> dict:
+    def tell(self, id: int, rewards=None, *, total=None, ask_next: bool = False, timeout: float = 3600.0) -> dict:
         """Count rollout ``id``: its per-step ``rewards`` (``T`` numbers; the EM algorithms
         credit each step) or its return ``total``. Runs the iteration's update if it was the
-        last of ``H``. Returns ``{"id", "iteration", "return", "updated"}``.
+        last of ``H``. Returns ``{"id", "iteration", "return", "updated"}``, and with
+        ``ask_next`` also ``"next"``: the next rollout (as :meth:`ask` gives it, with
+        ``timeout``; None while all are pending), handed out under the same lock -- a
+        robot's loop in one round trip instead of two.
 
         Raises:
             ValueError: rewards of the wrong length, NaN or infinite (nothing is stored).
@@ -235,7 +252,11 @@ class PolicyStudy:
             progress = self._recover()
             trial = self._told_trial(id, progress)
             self.storage.set_trial_user_attr(trial._trial_id, REWARDS, values)
-            return self._count(trial, values, progress)
+            out, progress = self._count(trial, values, progress)
+            if ask_next:
+                rollout = self._hand_out(progress, timeout)
+                out["next"] = None if rollout is None else rollout.to_json()
+            return out
 
     def fail(self, id: int, reason: str, *, reward: float | None = None) -> dict:
         """Rollout ``id`` failed (the robot fell, the episode broke off). Without ``reward``
@@ -252,7 +273,7 @@ class PolicyStudy:
                 self.storage.set_trial_state_values(trial._trial_id, TrialState.FAIL)
                 return {"id": id, "iteration": progress["iteration"], "return": None, "updated": False}
             self.storage.set_trial_user_attr(trial._trial_id, REWARDS, values)
-            return self._count(trial, values, progress)
+            return self._count(trial, values, progress)[0]
 
     def _told_trial(self, id: int, progress: dict):
         """The pending trial ``id`` of the current iteration, or a :class:`RolloutError`."""
@@ -275,9 +296,10 @@ class PolicyStudy:
                                "was changed; ask for a new rollout")
         return trial
 
-    def _count(self, trial, values: list[float], progress: dict) -> dict:
+    def _count(self, trial, values: list[float], progress: dict) -> tuple[dict, dict]:
         """Commit a told rollout into :data:`PROGRESS`, run the update if it completes the
-        iteration, and close its trial."""
+        iteration, and close its trial. Returns what :meth:`tell` returns, and the new
+        :data:`PROGRESS`."""
         from optuna.trial import TrialState
 
         ret = float(sum(values))
@@ -287,78 +309,7 @@ class PolicyStudy:
         self.storage.set_study_user_attr(self.study_id, PROGRESS, progress)
         updated = len(told) == self.spec.rollouts
         if updated:
-            self._update(progress, trial._trial_id)
+            progress = self._update(progress, trial._trial_id)
         self.storage.set_trial_state_values(trial._trial_id, TrialState.COMPLETE, [ret])
-        return {"id": trial.number, "iteration": it, "return": ret, "updated": updated}
-
-    # ------------------------------------------------------------- recovery, update
-    def _recover(self) -> dict:
-        """Put right what a killed process left, from the pending trials alone: a told
-        rollout not yet counted is counted, one counted but not closed is closed, a stray
-        copy fails (``"superseded"``), and an iteration with all ``H`` told but not updated
-        is updated. Keeps the pending rollouts in ``_open`` (one past its deadline can still
-        be told until :meth:`_hand_out` hands its slot out again and fails it, ``"timeout"``).
-        Returns :data:`PROGRESS`."""
-        from optuna.trial import TrialState
-
-        progress = self.progress()
-        it, told = progress["iteration"], dict(progress["told"])
-        to_close, last = [], None
-        self._open = {}  # number -> trial: the rollouts pending now (untold, in time, this iteration)
-        for t in self._running():
-            a = t.user_attrs
-            if ITERATION not in a:  # not a rollout of this study's
-                continue
-            if REWARDS not in a and a[ITERATION] == it:  # pending (past its deadline: until handed out again)
-                self._open[t.number] = t
-                continue
-            slot = str(a[SLOT])
-            if REWARDS in a and a[ITERATION] == it and slot not in told:
-                told[slot] = [t._trial_id, float(sum(a[REWARDS]))]
-            if REWARDS in a and (a[ITERATION] < it or told[slot][0] == t._trial_id):
-                to_close.append(t)
-                last = t._trial_id if a[ITERATION] == it else last
-                continue
-            self._close_failed(t, "superseded")  # a copy of a slot told by another, or of an updated iteration
-        if told != progress["told"]:
-            progress = dict(progress, told=told)
-            self.storage.set_study_user_attr(self.study_id, PROGRESS, progress)
-        if len(told) == self.spec.rollouts:
-            self._update(progress, last)
-            progress = self.progress()
-        for t in to_close:
-            self.storage.set_trial_state_values(t._trial_id, TrialState.COMPLETE, [float(sum(t.user_attrs[REWARDS]))])
-        return progress
-
-    def _close_failed(self, trial, reason: str) -> None:
-        from optuna.trial import TrialState
-
-        self.storage.set_trial_user_attr(trial._trial_id, FAIL_REASON, reason)
-        self.storage.set_trial_state_values(trial._trial_id, TrialState.FAIL)
-
-    def _update(self, progress: dict, trial_id: int) -> None:
-        """The iteration's update, from its ``H`` told rollouts in slot order; writes the new
-        state and the next rollouts into the other buffer, the mean into trial ``trial_id``
-        (still pending), then commits :data:`PROGRESS` (the next iteration)."""
-        import copy
-
-        import torch
-
-        it, state = progress["iteration"], self._state(progress)
-        search = self.spec.build_search()
-        search.load_state_dict(copy.deepcopy(state["search"]))
-        theta = search.ask()[0]  # (H, d, p): the search's pending rollouts, as handed out
-        if not torch.equal(theta, state["thetas"]):
-            raise RuntimeError(f"the {self.spec.algo} search re-asked other rollouts from its stored state than it "
-                               "handed out: its state_dict does not hold all its random state")
-        rows = [self.storage.get_trial(progress["told"][str(h)][0]).user_attrs[REWARDS]
-                for h in range(self.spec.rollouts)]
-        search.tell(self.spec.rollout_data(theta, torch.tensor(rows, dtype=torch.float64)))  # (H, T) rewards
-        after = copy.deepcopy(search.state_dict())
-        mean = search.mean[0].tolist()  # (d, p)
-        buffer = 1 - progress["buffer"]
-        self._write_iteration(it + 1, buffer, after, search.ask()[0])
-        self.storage.set_trial_user_attr(trial_id, MEAN, mean)
-        self.storage.set_trial_user_attr(trial_id, UPDATED_TO, it + 1)
-        self.storage.set_study_user_attr(self.study_id, PROGRESS, {"iteration": it + 1, "told": {}, "buffer": buffer})
-        self.updates.append(it)
+        self._open.pop(trial._trial_id, None)
+        return {"id": trial._trial_id, "iteration": it, "return": ret, "updated": updated}, progress

@@ -16,8 +16,20 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["DEADLINE", "FAIL_REASON", "ITERATION", "MEAN", "PROGRESS", "REWARDS", "Rollout", "SLOT", "SPEC",
-           "THETA", "UPDATED_TO", "checked_rewards"]
+__all__ = [
+    "DEADLINE",
+    "FAIL_REASON",
+    "ITERATION",
+    "MEAN",
+    "PROGRESS",
+    "REWARDS",
+    "SLOT",
+    "SPEC",
+    "THETA",
+    "UPDATED_TO",
+    "Rollout",
+    "checked_rewards",
+]
 
 SPEC = "torch_pepper.spec"
 PROGRESS = "torch_pepper.progress"
@@ -36,7 +48,8 @@ class Rollout:
     """One rollout handed to a robot (one Optuna trial).
 
     Attributes:
-        id: the Optuna trial number (``tell`` and ``fail`` take it).
+        id: the Optuna trial's id (``FrozenTrial._trial_id``, the dashboard's ``trial_id``;
+            unique in the storage), which ``tell`` and ``fail`` take.
         iteration: the update it belongs to (0: drawn around the initial mean).
         slot: its index ``h`` among the iteration's ``H`` rollouts.
         theta: ``d x p`` nested lists, the parameters held for the episode.

@@ -103,7 +103,7 @@ class StudySpec:
     def __post_init__(self) -> None:
         from ..names import ALGORITHMS, missing_extra
 
-        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen: normalised once)
+        set_ = lambda k, v: object.__setattr__(self, k, v)
         _whole("action_dim d", self.action_dim, 1)
         _whole("steps T", self.steps, 1)
         _whole("rollouts H", self.rollouts, 1)
