@@ -198,5 +198,9 @@ def test_export_is_read_by_load_policy_and_plot_draws(study, tmp_path):
     want = (SPEC.phi().double()[0] @ mean.T).clamp(-0.5, 0.5)
     assert torch.allclose(td["action"].double(), want, atol=1e-6)
     assert status(study)["iteration"] == 2
+    from torch_pepper.plotting import plot_curves  # the other commands' figure reads the export
+
+    plot_curves(results, tmp_path / "curves.png", ylabel="return")
+    assert (tmp_path / "curves.png").stat().st_size > 5000
     png = plot(study, tmp_path / "curve.png")
     assert png.stat().st_size > 5000

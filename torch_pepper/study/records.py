@@ -72,7 +72,15 @@ class Rollout:
 def checked_rewards(steps: int, rewards: Any = None, total: Any = None) -> list[float]:
     """The told rewards as ``T`` finite floats: ``rewards`` (``T`` numbers), or the return
     ``total`` credited to the whole episode (at its last step, so that every step's
-    reward-to-go is the return). A ValueError says what is wrong and what to give."""
+    reward-to-go is the return). A ValueError says what is wrong and what to give.
+
+    >>> checked_rewards(3, total=2.0)
+    [0.0, 0.0, 2.0]
+    >>> checked_rewards(3, [1, 2])
+    Traceback (most recent call last):
+    ...
+    ValueError: rewards has 2 values but the study's episodes have T=3 steps; tell one reward per step, or the episode's return as 'return'
+    """
     if (rewards is None) == (total is None):
         raise ValueError(f"tell needs either 'rewards' ({steps} per-step numbers) or 'return' (one number), not "
                          f"{'both' if rewards is not None else 'neither'}")

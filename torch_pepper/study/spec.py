@@ -77,6 +77,10 @@ class StudySpec:
             action alone), as :class:`~torch_pepper.search.SearchSettings` says.
         mean0: the initial mean ``d x p`` (None: zeros, the start posture).
         dtype: the search's dtype, ``"float32"`` or ``"float64"``.
+
+    >>> spec = StudySpec(action_dim=26, steps=5, bases=2, feature_variance=2.0, feature_spacing=4.0)
+    >>> spec.phi().shape, spec.latent_dim, spec.algo
+    (torch.Size([5, 2]), 13, 'pepper-adaptive')
     """
 
     action_dim: int
