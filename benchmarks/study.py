@@ -49,10 +49,11 @@ def in_memory(spec: StudySpec, rollouts: int) -> float:
     return (time.perf_counter() - start) / (rollouts // H * H)
 
 
-def in_study(spec: StudySpec, rollouts: int, folder: Path, name: str) -> list[float]:
-    """Seconds of every rollout (ask, rewards, tell) of a study on an SQLite file."""
+def in_study(spec: StudySpec, rollouts: int, folder: Path, name: str) -> tuple[list[float], float]:
+    """Seconds of every rollout (ask, rewards, tell) of a study on an SQLite file, and this
+    process's CPU seconds per rollout (steadier than wall time on a machine shared with others)."""
     study = PolicyStudy.create(name, spec, f"sqlite:///{folder}/{name}.db")
-    times = []
+    times, cpu = [], time.process_time()
     r = study.ask().to_json()
     for _ in tqdm(range(rollouts), desc=name, leave=False):
         t0 = time.perf_counter()
@@ -61,7 +62,7 @@ def in_study(spec: StudySpec, rollouts: int, folder: Path, name: str) -> list[fl
         told = study.tell(r["id"], rewards(torch.tensor(r["actions"])).tolist(), ask_next=True)
         r = told["next"]
         times.append(time.perf_counter() - t0)
-    return times
+    return times, (time.process_time() - cpu) / rollouts
 
 
 def main() -> None:
@@ -76,18 +77,21 @@ def main() -> None:
     for size in args.sizes.split(","):
         spec = StudySpec(**SIZES[size])
         plain = in_memory(spec, min(args.rollouts, 20 * spec.rollouts))
-        times = in_study(spec, args.rollouts, folder, size)
+        times, cpu = in_study(spec, args.rollouts, folder, size)
         first, last = sum(times[:100]) / 100, sum(times[-100:]) / 100
         mean = sum(times) / len(times)
         report[size] = {"parameters": spec.action_dim * spec.bases, "rollouts": args.rollouts,
-                        "ms_first_100": 1e3 * first, "ms_last_100": 1e3 * last, "ms_mean": 1e3 * mean,
+                        "ms_first_100": 1e3 * first, "ms_last_100": 1e3 * last, "ms_mean": 1e3 * mean, "cpu_ms_mean": 1e3 * cpu,
                         "ms_in_memory": 1e3 * plain, "ms_overhead": 1e3 * (mean - plain),
                         "ratio_to_in_memory": mean / plain, "last_over_first": last / first}
         r = report[size]
         print(f"{size} ({r['parameters']} parameters, H={spec.rollouts}): {r['ms_mean']:.1f} ms a rollout "
-              f"(first 100: {r['ms_first_100']:.1f}, last 100: {r['ms_last_100']:.1f}, x{r['last_over_first']:.2f}); "
+              f"({r['cpu_ms_mean']:.1f} ms CPU; first 100: {r['ms_first_100']:.1f}, last 100: {r['ms_last_100']:.1f}, x{r['last_over_first']:.2f}); "
               f"in memory {r['ms_in_memory']:.2f} ms; overhead {r['ms_overhead']:.1f} ms, "
               f"ratio {r['ratio_to_in_memory']:.0f}x", flush=True)
+    import os
+
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(json.dumps(report, indent=1))
 
 

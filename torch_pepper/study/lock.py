@@ -52,6 +52,7 @@ class StorageLock:
         self.storage, self.name, self.lease, self.wait = storage, f"{name}:lock", float(lease), wait
         self._study_id: int | None = None
         self._token: str | None = None
+        self._since = 0.0  # when this process took it (monotonic)
         self._seen: tuple[int, str | None, float] | None = None  # (study id, token, first seen)
 
     def acquire(self) -> None:
@@ -66,7 +67,7 @@ class StorageLock:
             except DuplicatedStudyError:
                 self._break_if_abandoned()
             else:
-                self._study_id, self._token = sid, uuid.uuid4().hex
+                self._study_id, self._token, self._since = sid, uuid.uuid4().hex, time.monotonic()
                 self.storage.set_study_user_attr(sid, "holder", {"host": HOST, "pid": os.getpid(),
                                                                  "token": self._token})
                 return
@@ -118,8 +119,10 @@ class StorageLock:
         sid, self._study_id = self._study_id, None
         if sid is None:
             return
-        try:  # still ours (not broken and taken by another process under a reused id)
-            if self.storage.get_study_user_attrs(sid).get("holder", {}).get("token") == self._token:
+        try:
+            # held past the lease, it may have been broken and taken under a reused id: still ours?
+            if time.monotonic() - self._since < 0.5 * self.lease or \
+                    self.storage.get_study_user_attrs(sid).get("holder", {}).get("token") == self._token:
                 self.storage.delete_study(sid)
         except KeyError:
             pass
