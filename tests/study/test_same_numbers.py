@@ -134,10 +134,12 @@ def test_cli_study_equals_simulator_run(runs, tmp_path):
     env = BukinEnv(dtype=torch.float64)
 
     def robot(n: int) -> None:
+        """``n`` rollouts: ``tell --ask`` tells one and hands out the next (``ask`` where none was free)."""
+        r = None
         for _ in range(n):
-            r = _cli("ask", "b", "--storage", url)
+            r = r or _cli("ask", "b", "--storage", url)
             told = {"id": r["id"], "rewards": play(env, r["theta"], torch.float64)}
-            _cli("tell", "b", "--storage", url, stdin=json.dumps(told))
+            r = _cli("tell", "b", "--storage", url, "--ask", stdin=json.dumps(told))["next"]
 
     with ThreadPoolExecutor(2) as pool:
         list(pool.map(robot, [ROLLOUTS, ROLLOUTS]))
