@@ -63,7 +63,8 @@ def _add_create(sub) -> None:
 def add_study(sub) -> None:
     """Add ``study`` and its commands to the ``torch-pepper`` subparsers ``sub``."""
     top = sub.add_parser(STUDY, help="a policy search as an Optuna study that robots drive by ask and tell",
-                         description=__doc__.split("\n\n")[0])
+                         description="A policy search as an Optuna study that robots drive: ask for a rollout, "
+                         "play it, tell its rewards; JSON on stdin/stdout (see docs/study.md).")
     cmds = top.add_subparsers(dest="study_command", required=True, metavar="{create,ask,tell,fail,status,plot,"
                               "export,serve}")
     _add_create(cmds)
