@@ -204,6 +204,8 @@ class PolicyStudy(Bookkeeping):
             poll = min(0.25, poll * 1.5)
 
     def _hand_out(self, progress: dict, timeout: float) -> Rollout | None:
+        """A new trial for the first free slot of the iteration (failing the copies of it past
+        their deadline), with its attributes in the one call that makes it; None if none is free."""
         import datetime
 
         from optuna.trial import FrozenTrial, TrialState
