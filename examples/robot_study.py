@@ -55,9 +55,8 @@ def controller(name: str, storage: str, iterations: int) -> None:
         rewards = td["next", "reward"].reshape(-1).tolist()  # T per-step rewards (0 after a fall)
         told = study_cli("tell", name, "--storage", storage, stdin=json.dumps({"id": rollout["id"],
                                                                                 "rewards": rewards}))
-        print(f"robot {os.getpid()}: rollout {rollout['id']:3d}, iteration {told['iteration']}, slot {rollout['slot']:2d}, "
-              f"return "
-              f"{told['return']:.3f}{'  -> update' if told['updated'] else ''}", flush=True)
+        print(f"robot {os.getpid()}: rollout {rollout['id']:3d}, iteration {told['iteration']}, slot "
+              f"{rollout['slot']:2d}, return {told['return']:.3f}{'  -> update' if told['updated'] else ''}", flush=True)
     nao.close()
 
 
