@@ -1,6 +1,7 @@
 """What a study costs per rollout on an SQLite file: ask + tell + the update (amortised over
-its ``H`` rollouts; a robot's loop, ``tell(..., ask_next=True)``: one call a rollout), against the same search run in memory (``search.ask()`` /
-``search.tell(td)`` with the same rewards) in the same process.
+its ``H`` rollouts; a robot's loop, ``tell(..., ask_next=True)``: one call a rollout),
+against the same search run in memory (``search.ask()`` / ``search.tell(td)`` with the same
+rewards) in the same process.
 
 Two sizes: NAO's 52 parameters (d = 26, p = 2, T = 5, H = 20) and the arm's 494 (d = 26,
 p = 19, T = 50, H = 50), ``pepper-adaptive``. Each is driven for ``--rollouts`` rollouts by one
@@ -81,12 +82,14 @@ def main() -> None:
         first, last = sum(times[:100]) / 100, sum(times[-100:]) / 100
         mean = sum(times) / len(times)
         report[size] = {"parameters": spec.action_dim * spec.bases, "rollouts": args.rollouts,
-                        "ms_first_100": 1e3 * first, "ms_last_100": 1e3 * last, "ms_mean": 1e3 * mean, "cpu_ms_mean": 1e3 * cpu,
+                        "ms_first_100": 1e3 * first, "ms_last_100": 1e3 * last, "ms_mean": 1e3 * mean,
+                        "cpu_ms_mean": 1e3 * cpu,
                         "ms_in_memory": 1e3 * plain, "ms_overhead": 1e3 * (mean - plain),
                         "ratio_to_in_memory": mean / plain, "last_over_first": last / first}
         r = report[size]
         print(f"{size} ({r['parameters']} parameters, H={spec.rollouts}): {r['ms_mean']:.1f} ms a rollout "
-              f"({r['cpu_ms_mean']:.1f} ms CPU; first 100: {r['ms_first_100']:.1f}, last 100: {r['ms_last_100']:.1f}, x{r['last_over_first']:.2f}); "
+              f"({r['cpu_ms_mean']:.1f} ms CPU; first 100: {r['ms_first_100']:.1f}, last 100: "
+              f"{r['ms_last_100']:.1f}, x{r['last_over_first']:.2f}); "
               f"in memory {r['ms_in_memory']:.2f} ms; overhead {r['ms_overhead']:.1f} ms, "
               f"ratio {r['ratio_to_in_memory']:.0f}x", flush=True)
     import os

@@ -56,7 +56,8 @@ def controller(name: str, storage: str, iterations: int) -> None:
         told = study_cli("tell", name, "--storage", storage, stdin=json.dumps({"id": rollout["id"],
                                                                                 "rewards": rewards}))
         print(f"robot {os.getpid()}: rollout {rollout['id']:3d}, iteration {told['iteration']}, slot "
-              f"{rollout['slot']:2d}, return {told['return']:.3f}{'  -> update' if told['updated'] else ''}", flush=True)
+              f"{rollout['slot']:2d}, return {told['return']:.3f}{'  -> update' if told['updated'] else ''}",
+              flush=True)
     nao.close()
 
 

@@ -79,7 +79,7 @@ def checked_rewards(steps: int, rewards: Any = None, total: Any = None) -> list[
     >>> checked_rewards(3, [1, 2])
     Traceback (most recent call last):
     ...
-    ValueError: rewards has 2 values but the study's episodes have T=3 steps; tell one reward per step, or the episode's return as 'return'
+    ValueError: rewards has 2 values but the study's episodes have T=3 steps; ...
     """
     if (rewards is None) == (total is None):
         raise ValueError(f"tell needs either 'rewards' ({steps} per-step numbers) or 'return' (one number), not "
