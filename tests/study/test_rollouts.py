@@ -57,7 +57,8 @@ def test_failed_rollout_is_handed_out_again_with_its_theta(study):
 def test_failed_rollout_with_reward_counts_with_that_return(study):
     r = study.ask()
     out = study.fail(r.id, "fell", reward=-5.0)
-    assert out["return"] == -5.0 and study.progress()["told"] == {str(r.slot): [out_id(study, r.id), -5.0]}
+    assert out["return"] == -5.0 and study.progress()["told"] == {str(r.slot): [out_id(study, r.id), -5.0,
+                                                                                           [0.0, 0.0, -5.0]]}
     assert study.ask().slot != r.slot
 
 

@@ -140,6 +140,8 @@ def test_cli_study_equals_simulator_run(runs, tmp_path):
             r = r or _cli("ask", "b", "--storage", url)
             told = {"id": r["id"], "rewards": play(env, r["theta"], torch.float64)}
             r = _cli("tell", "b", "--storage", url, "--ask", stdin=json.dumps(told))["next"]
+        if r is not None:  # the rollout handed out with the last tell: back for the other robot
+            _cli("fail", "b", "--storage", url, "--id", str(r["id"]), "--reason", "robot stopped")
 
     with ThreadPoolExecutor(2) as pool:
         list(pool.map(robot, [ROLLOUTS, ROLLOUTS]))

@@ -42,7 +42,7 @@ class Bookkeeping:
                 continue
             slot = str(a[SLOT])
             if REWARDS in a and a[ITERATION] == it and slot not in told:
-                told[slot] = [t._trial_id, float(sum(a[REWARDS]))]
+                told[slot] = [t._trial_id, float(sum(a[REWARDS])), a[REWARDS]]
             if REWARDS in a and (a[ITERATION] < it or told[slot][0] == t._trial_id):
                 to_close.append(t)
                 last = t._trial_id if a[ITERATION] == it else last
@@ -78,8 +78,7 @@ class Bookkeeping:
         if not torch.equal(theta, state["thetas"]):
             raise RuntimeError(f"the {self.spec.algo} search re-asked other rollouts from its stored state than it "
                                "handed out: its state_dict does not hold all its random state")
-        rows = [self.storage.get_trial(progress["told"][str(h)][0]).user_attrs[REWARDS]
-                for h in range(self.spec.rollouts)]
+        rows = [progress["told"][str(h)][2] for h in range(self.spec.rollouts)]  # (H, T) rewards
         search.tell(self.spec.rollout_data(theta, torch.tensor(rows, dtype=torch.float64)))  # (H, T) rewards
         after = copy.deepcopy(search.state_dict())
         mean = search.mean[0].tolist()  # (d, p)

@@ -130,7 +130,7 @@ class PolicyStudy(Bookkeeping):
         return StorageLock(self.storage, self.name, lease=self.lease)
 
     def progress(self) -> dict:
-        """``{"iteration", "told": {slot: [trial id, return]}, "buffer"}`` (see :mod:`.records`)."""
+        """``{"iteration", "told": {slot: [trial id, return, rewards]}, "buffer"}`` (see :mod:`.records`)."""
         return self.storage.get_study_user_attrs(self.study_id)[PROGRESS]
 
     def _system_attrs(self, progress: dict) -> dict:
@@ -306,7 +306,7 @@ class PolicyStudy(Bookkeeping):
 
         ret = float(sum(values))
         slot, it = trial.user_attrs[SLOT], progress["iteration"]
-        told = dict(progress["told"], **{str(slot): [trial._trial_id, ret]})
+        told = dict(progress["told"], **{str(slot): [trial._trial_id, ret, values]})
         progress = dict(progress, told=told)
         self.storage.set_study_user_attr(self.study_id, PROGRESS, progress)
         updated = len(told) == self.spec.rollouts

@@ -1,8 +1,9 @@
 """The names the study keeps in its Optuna storage, and the checks of what a robot tells.
 
 Study user attributes (shown by the dashboard): :data:`SPEC` (the :class:`StudySpec`) and
-:data:`PROGRESS` (``{"iteration", "told": {slot: [trial id, return]}, "buffer"}``, written in
-one call: the commit point of every tell and every update). Study system attributes: the
+:data:`PROGRESS` (``{"iteration", "told": {slot: [trial id, return, rewards]}, "buffer"}``,
+written in one call: the commit point of every tell and every update; the update reads the
+rewards from it). Study system attributes: the
 search's state of the current iteration, ``state<buffer>:*`` (:func:`~.connect.write_blob`;
 two buffers, so that an update killed half-way leaves the committed one whole). Trial user
 attributes: :data:`ITERATION`, :data:`SLOT`, :data:`THETA`, :data:`DEADLINE` (at ask),
