@@ -23,6 +23,7 @@ from pathlib import Path
 from ..tasks import TaskSpec
 from .parser import PROG, UsageError, build_parser, prepare
 from .play import PLAY, play
+from .study import STUDY, study
 
 __all__ = ["build_parser", "main"]
 
@@ -82,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         if args.command == PLAY:
             return play(args)
+        if args.command == STUDY:
+            return study(args)
         args, spec, config = prepare(args)
         _check_device(config["device"])
     except SystemExit as exc:  # --help, --version

@@ -12,6 +12,7 @@ from ..experiment.loggers import LOGGERS, check_logger
 from ..names import ALGORITHMS, PEERS, installed, missing_extra
 from ..tasks import COMMON_DEFAULTS, TASKS, TaskSpec, number_above, whole_number
 from .play import PLAY, add_play
+from .study import STUDY, add_study
 
 __all__ = ["PROG", "UsageError", "build_parser", "prepare"]
 
@@ -135,10 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="PePPER policy search (K. S. Luck 2014) with PoWER and CMA-ES "
                      "baselines on the thesis's experiments.")
     parser.add_argument("--version", action=_Version)
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join([*TASKS, PLAY]) + "}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join([*TASKS, PLAY, STUDY]) + "}")
     for spec in TASKS.values():
         _add_task(sub, spec)
     add_play(sub)
+    add_study(sub)
     return parser
 
 
