@@ -111,12 +111,15 @@ def test_robots_and_proxy_killed_at_random(tmp_path):
     logs = [tmp_path / f"robot{i}.jsonl" for i in range(len(urls))]
     robots = [_start_robot(u, log) for u, log in zip(urls, logs)]
     rng, kills, start = random.Random(0), 0, time.monotonic()
+    # the kills land at rollouts drawn over the first two thirds of the study, whatever the
+    # machine's speed: at most one poll (20 ms) after the study has got there
+    total = ITERATIONS * SPEC.rollouts
+    at = sorted(rng.sample(range(2, 2 * total // 3), 12))
     study = PolicyStudy.open("shared", sqlite)
     try:
-        while study.progress()["iteration"] < ITERATIONS:
-            assert time.monotonic() - start < 90, f"stuck at {study.progress()}"
-            time.sleep(rng.uniform(0.2, 0.8))
-            if kills < 16:
+        while (progress := study.progress())["iteration"] < ITERATIONS:
+            assert time.monotonic() - start < 90, f"stuck at {progress}"
+            if kills < len(at) and progress["iteration"] * SPEC.rollouts + len(progress["told"]) >= at[kills]:
                 i = rng.randrange(len(robots) + 1)
                 if i == len(robots):  # the proxy
                     _kill(proxy)
@@ -128,10 +131,11 @@ def test_robots_and_proxy_killed_at_random(tmp_path):
             for i, r in enumerate(robots):  # one that ended early (e.g. the proxy was away) starts again
                 if not r.is_alive() and study.progress()["iteration"] < ITERATIONS:
                     robots[i] = _start_robot(urls[i], logs[i])
+            time.sleep(0.02)
     finally:
         for p in [*robots, proxy]:
             _kill(p)
-    assert kills >= 8
+    assert kills >= 10, kills
     trials = study.storage.get_all_trials(study.study_id, deepcopy=False)
     _check_slots(trials)
     updates = [t.user_attrs[UPDATED_TO] for t in trials if UPDATED_TO in t.user_attrs]
