@@ -76,7 +76,7 @@ class RayPool:
         refs = {task.remote(key, unit, queue, self.threads): key for key, unit in units.items()}
         starts: dict[Hashable, int] = {}
         try:
-            while refs:
+            while True:  # the queue is read once more after the last unit ended: its news may come last
                 for key, value, pid in _drain(queue, Empty):
                     if value != _STARTED:
                         news(key, value)
@@ -86,6 +86,8 @@ class RayPool:
                         warnings.warn(f"the Ray worker running {key} died; Ray runs it again (attempt "
                                       f"{starts[key]}, pid {pid}) from what it saved: the results stay the same",
                                       RuntimeWarning, stacklevel=2)
+                if not refs:
+                    break
                 ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.2)
                 for ref in ready:
                     key = refs.pop(ref)
