@@ -47,9 +47,9 @@ def uninterrupted(tmp_path_factory):
     return results
 
 
-# every signal on one task; on the gym run with worker processes SIGINT and SIGTERM (SIGHUP
-# takes SIGTERM's handler)
-CASES = [("bukin", s) for s in STOPS] + [("gym", signal.SIGINT), ("gym", signal.SIGTERM)]
+# every signal on one task; on the gym run with worker processes SIGTERM (SIGHUP takes its
+# handler, and SIGINT reaches the same KeyboardInterrupt path, which bukin's runs check)
+CASES = [("bukin", s) for s in STOPS] + [("gym", signal.SIGTERM)]
 
 
 @pytest.mark.parametrize(("task", "signum"), CASES, ids=lambda c: c if isinstance(c, str) else signal.Signals(c).name)
