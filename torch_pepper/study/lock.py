@@ -67,9 +67,12 @@ class StorageLock:
             except DuplicatedStudyError:
                 self._break_if_abandoned()
             else:
-                self._study_id, self._token, self._since = sid, uuid.uuid4().hex, time.monotonic()
-                self.storage.set_study_user_attr(sid, "holder", {"host": HOST, "pid": os.getpid(),
-                                                                 "token": self._token})
+                token = uuid.uuid4().hex
+                try:
+                    self.storage.set_study_user_attr(sid, "holder", {"host": HOST, "pid": os.getpid(), "token": token})
+                except KeyError:  # broken as abandoned before its holder was written (the storage was away): again
+                    continue
+                self._study_id, self._token, self._since = sid, token, time.monotonic()
                 return
             self._wait_while_held(pause)
             if self.wait is not None and time.monotonic() - start > self.wait:
