@@ -4,8 +4,6 @@ each run by a process that holds the study's lock."""
 
 from __future__ import annotations
 
-import contextlib
-
 from .records import (
     FAIL_REASON,
     ITERATION,
@@ -56,17 +54,14 @@ class Bookkeeping:
         if len(told) == self.spec.rollouts:
             progress = self._update(progress, last)
         for t in to_close:
-            with _closed_already():
-                self.storage.set_trial_state_values(t._trial_id, TrialState.COMPLETE,
-                                                    [float(sum(t.user_attrs[REWARDS]))])
+            self.storage.set_trial_state_values(t._trial_id, TrialState.COMPLETE, [float(sum(t.user_attrs[REWARDS]))])
         return progress
 
     def _close_failed(self, trial, reason: str) -> None:
         from optuna.trial import TrialState
 
-        with _closed_already():
-            self.storage.set_trial_user_attr(trial._trial_id, FAIL_REASON, reason)
-            self.storage.set_trial_state_values(trial._trial_id, TrialState.FAIL)
+        self.storage.set_trial_user_attr(trial._trial_id, FAIL_REASON, reason)
+        self.storage.set_trial_state_values(trial._trial_id, TrialState.FAIL)
 
     def _update(self, progress: dict, trial_id: int) -> dict:
         """The iteration's update, from its ``H`` told rollouts in slot order; writes the new
@@ -95,15 +90,3 @@ class Bookkeeping:
         self.storage.set_study_user_attr(self.study_id, PROGRESS, progress)
         self.updates.append(it)
         return progress
-
-
-@contextlib.contextmanager
-def _closed_already():
-    """Closing a trial that is closed already is done: a call the storage carried out but whose
-    answer was lost (the gRPC proxy killed meanwhile) is sent again by the retry, and refused."""
-    from optuna.exceptions import UpdateFinishedTrialError
-
-    try:
-        yield
-    except UpdateFinishedTrialError:
-        pass
