@@ -7,7 +7,7 @@ from torchrl.envs import PendulumEnv
 
 from torch_pepper.envs import GymFactory, with_features
 from torch_pepper.rollouts.env_episodes import EnvEpisodes
-from torch_pepper.rollouts.passes import EnvSetupError
+from torch_pepper.envs.errors import EnvSetupError
 
 pytest.importorskip("gymnasium")  # the [gym] extra
 torch.set_num_threads(1)

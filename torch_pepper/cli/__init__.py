@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from threadpoolctl import threadpool_limits
 
-    from ..rollouts.passes import EnvSetupError
+    from ..envs.errors import EnvSetupError
     from ..experiment.loggers import make_logger
     from ..experiment import RunConfig
     from ..experiment.storage import FolderInUseError, locked_folder

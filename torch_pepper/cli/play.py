@@ -40,7 +40,7 @@ def play(args) -> int:
     stderr (exit 2: no saved policy, an unknown algorithm or trial, an env Gymnasium cannot make)."""
     import torch
 
-    from ..rollouts.passes import EnvSetupError
+    from ..envs.errors import EnvSetupError
     from ..playback.play import play_episodes
     from ..playback.saved_policy import load_policy
 

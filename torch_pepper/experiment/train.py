@@ -119,7 +119,7 @@ def train(
         the initial mean policy.
 
     Raises:
-        EnvSetupError: (a ``ValueError``, :mod:`torch_pepper.rollouts.passes`) the env cannot be
+        EnvSetupError: (a ``ValueError``, :mod:`torch_pepper.envs.errors`) the env cannot be
             trained on as given -- Gymnasium cannot make it, its actions are discrete, it has no
             time limit and ``max_steps`` is None, ... -- found before anything is written.
         FolderInUseError: (a ``RuntimeError``, :mod:`torch_pepper.experiment.storage`) another live run
@@ -145,7 +145,8 @@ def train(
             with locked_folder(folder):  # policies.pt too
                 results = run_task(task, cfg, folder, progress=progress, logger=logger, resume=resume)
                 if out is not None:
-                    policies = {a: dict(v, **envs.layout) for a, v in task.on_iteration.policies.items()}
+                    layout = envs.layout
+                    policies = {a: dict(v, **layout) for a, v in task.on_iteration.policies.items()}
                     atomic_save(lambda path: torch.save(policies, path), folder / "policies.pt")
         return results
 

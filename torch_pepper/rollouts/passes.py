@@ -1,8 +1,9 @@
 """Playing one parameter matrix per rollout on a torchrl env, one pass of its rows at a time:
 :class:`Pass`, :class:`PassPlayer` (the step loop; the workers' players are
-:class:`~torch_pepper.rollouts.setup.FeaturedEnvPlayers`), and what they read off an env (:func:`action_dim`, :func:`flat_batch`, the action
-bounds, :class:`EnvSetupError`). :class:`~torch_pepper.rollouts.env_episodes.EnvEpisodes` splits
-a search's rollouts into passes."""
+:class:`~torch_pepper.rollouts.setup.FeaturedEnvPlayers`), and what they read off an env
+(:func:`action_dim`, :func:`flat_batch`, the action bounds; what they cannot use is an
+:class:`~torch_pepper.envs.errors.EnvSetupError`). :class:`~torch_pepper.rollouts.env_episodes.EnvEpisodes`
+splits a search's rollouts into passes."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from ..envs.errors import EnvSetupError
 from ..envs.feature_transforms import ObservationFeatures, find_transform
 from .gym_steps import direct_steps
 
-__all__ = ["EnvSetupError", "Pass", "PassPlayer", "action_dim", "flat_batch", "innermost"]
+__all__ = ["Pass", "PassPlayer", "action_dim", "flat_batch", "innermost"]
 
 
 def innermost(env: EnvBase) -> EnvBase:

@@ -17,7 +17,8 @@ from torchrl.envs import EnvBase, SerialEnv, StepCounter
 
 from ..envs.feature_transforms import ObservationFeatures, TimeFeatures, find_transform, with_features
 from .env_episodes import EnvEpisodes
-from .passes import EnvSetupError, PassPlayer, action_dim, flat_batch, innermost
+from ..envs.errors import EnvSetupError
+from .passes import PassPlayer, action_dim, flat_batch, innermost
 
 __all__ = ["ACTION_SPREAD", "PROBE_STEPS", "EnvSetup", "FeaturedEnvPlayers", "default_init_variance", "env_name",
            "episode_length", "make_checked", "mean_square_norm", "probe_length", "takes_num_envs"]
@@ -219,16 +220,17 @@ class EnvSetup:
         self.action_shape = tuple(spec.shape[len(eval_base.batch_size):])
         self.action_dim = action_dim(self.eval_env)
         self.feature_dim = self.eval_env.observation_spec["features"].shape[-1]
+        self._time = find_transform(self.eval_env, TimeFeatures)
 
     def default_init_variance(self) -> float:
         """:func:`default_init_variance` of these features and action bounds."""
-        time = find_transform(self.eval_env, TimeFeatures)
-        return default_init_variance(mean_square_norm(time, self.episodes.observation["rollout"]), self.episodes.bounds)
+        return default_init_variance(mean_square_norm(self._time, self.episodes.observation["rollout"]),
+                                     self.episodes.bounds)
 
     @property
     def layout(self) -> dict:
         """What ``policies.pt`` records beside each mean policy to rebuild its features."""
-        time, obs = find_transform(self.eval_env, TimeFeatures), self.episodes.observation["rollout"]
+        time, obs = self._time, self.episodes.observation["rollout"]
         return dict(features=self.features, max_steps=self.T, env=self._buildable,
                     num_features=None if time is None else time.num_features,
                     observation_keys=None if obs is None else list(obs.in_keys), action_shape=self.action_shape,
